@@ -1,0 +1,1 @@
+"""Labellers: scripted teachers (B-Pref) and vision-language models."""
