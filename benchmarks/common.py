@@ -1,0 +1,87 @@
+"""Shared helpers for the benchmark scripts: timing, hardware/version info, table and JSON output.
+
+Benchmarks measure and print; they never assert a time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def hardware_info() -> dict[str, Any]:
+    """CPU, core count, JAX backend and devices, and the versions of the main packages."""
+    import jax
+
+    info: dict[str, Any] = {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpu": _cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "jax_backend": jax.default_backend(),
+        "jax_devices": [str(d) for d in jax.devices()],
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    for mod in ("jax", "flax", "optax", "mujoco", "numpy"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - a missing package is reported, not fatal
+            info[mod] = None
+    return info
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def timeit(fn: Callable[[], Any], *, repeats: int = 3, warmup: int = 1) -> float:
+    """Best wall-clock seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs.
+
+    ``fn`` must block until its work is done (call ``jax.block_until_ready`` inside).
+    """
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def print_table(rows: list[dict[str, Any]], title: str = "") -> None:
+    """Print ``rows`` (dicts with the same keys) as an aligned text table."""
+    if title:
+        print(f"\n== {title}")
+    if not rows:
+        print("(no rows)")
+        return
+    keys = list(rows[0].keys())
+    fmt = lambda v: f"{v:,.1f}" if isinstance(v, float) else str(v)
+    widths = {k: max(len(k), *(len(fmt(r.get(k, ""))) for r in rows)) for k in keys}
+    print("  ".join(k.rjust(widths[k]) for k in keys))
+    for r in rows:
+        print("  ".join(fmt(r.get(k, "")).rjust(widths[k]) for k in keys))
+
+
+def write_json(name: str, rows: list[dict[str, Any]], out_dir: str | os.PathLike = "runs/benchmarks",
+               **extra: Any) -> Path:
+    """Write ``{"benchmark": name, "hardware": ..., "rows": rows, **extra}`` to ``out_dir/name.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.json"
+    path.write_text(json.dumps({"benchmark": name, "hardware": hardware_info(), "rows": rows, **extra},
+                               indent=2))
+    print(f"wrote {path}")
+    return path
