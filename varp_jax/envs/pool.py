@@ -1,0 +1,218 @@
+"""A pool of environments stepping in parallel worker processes, with automatic reset.
+
+``EnvPool(task, num_envs, seed)`` runs the envs in ``num_workers`` processes (default: one
+per env; ``backend="process"``, the default for ``num_envs > 1``), each stepping a contiguous
+block of envs, or all in this process (``backend="sync"``). Env ``i`` is reset
+with seed ``seed + i`` first and then keeps its own RNG, so a pool gives exactly what ``num_envs``
+sequential environments with those seeds give (tested). When an episode ends the env is reset
+automatically and the finished episode is returned as an :class:`EpisodeRecord` (its track-point
+path, true rewards, success, observations and actions, and -- with ``render_final=True`` -- its
+final frame and that frame's camera).
+
+Workers talk over pipes: a step sends ``[act_dim]`` floats and receives one small tuple, which
+measured faster than shared memory needs to be at these sizes (see the README's pool table).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from varp_jax.envs.base import EpisodeRecord
+from varp_jax.envs.registry import make_env
+
+
+@dataclass
+class StepResult:
+    """One batched step.
+
+    Attributes:
+        obs: ``[N, obs_dim]`` observation to act on next (a fresh reset's where an episode ended).
+        next_obs: ``[N, obs_dim]`` the step's true next observation (for the replay buffer).
+        reward: ``[N]`` true reward. terminated, truncated: ``[N]`` bool. success: ``[N]`` float
+            (``nan`` for tasks without success).
+        episodes: ``(env_index, EpisodeRecord)`` for every episode that ended at this step.
+    """
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    success: np.ndarray
+    episodes: list[tuple[int, EpisodeRecord]]
+
+
+class _EpisodeRunner:
+    """One env plus the bookkeeping of its current episode (used in workers and in sync mode)."""
+
+    def __init__(self, task: str, env_kwargs: dict[str, Any], render_final: bool, keep_obs: bool):
+        self.env = make_env(task, **env_kwargs)
+        self.render_final, self.keep_obs = render_final, keep_obs
+        self.has_success = self.env.has_success
+
+    def reset(self, seed: int | None) -> np.ndarray:
+        obs = self.env.reset(seed)
+        self._seed = seed
+        self._track = [self.env.track_point()]
+        self._rewards: list[float] = []
+        self._succ: list[float] = []
+        self._obs = [obs] if self.keep_obs else []
+        self._acts: list[np.ndarray] = []
+        return obs
+
+    def step(self, action: np.ndarray):
+        next_obs, r, term, trunc, info = self.env.step(action)
+        self._track.append(self.env.track_point())
+        self._rewards.append(r)
+        succ = float(info.get("success", np.nan))
+        self._succ.append(succ)
+        if self.keep_obs:
+            self._obs.append(next_obs)
+            self._acts.append(np.asarray(action, np.float32))
+        record = None
+        obs = next_obs
+        if term or trunc:
+            record = self._finish()
+            obs = self.reset(None)
+        return obs, next_obs, r, term, trunc, succ, record
+
+    def _finish(self) -> EpisodeRecord:
+        succ = np.asarray(self._succ)
+        rec = EpisodeRecord(
+            track=np.asarray(self._track), rewards=np.asarray(self._rewards, np.float32),
+            success=bool(np.nanmax(succ) > 0) if self.has_success else None,
+            final_success=bool(succ[-1] > 0) if self.has_success else None, seed=self._seed)
+        if self.keep_obs:
+            rec.extras["obs"] = np.asarray(self._obs, np.float32)
+            rec.extras["actions"] = np.asarray(self._acts, np.float32)
+        if self.render_final:
+            rec.frame = self.env.render()
+            rec.camera = self.env.camera()
+        return rec
+
+
+def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, keep_obs: bool,
+            count: int) -> None:
+    try:
+        runners = [_EpisodeRunner(task, env_kwargs, render_final, keep_obs) for _ in range(count)]
+        e = runners[0].env
+        conn.send(("ok", (e.obs_dim, e.act_dim, e.max_episode_steps, e.has_success)))
+        while True:
+            cmd, args = conn.recv()
+            if cmd == "close":
+                for r in runners:
+                    r.env.close()
+                conn.send(("ok", None))
+                return
+            conn.send(("ok", [getattr(r, cmd)(a) for r, a in zip(runners, args, strict=True)]))
+    except (EOFError, KeyboardInterrupt):
+        return
+    except Exception:  # noqa: BLE001 - sent to the parent, which raises it with the traceback
+        conn.send(("error", traceback.format_exc()))
+
+
+class EnvPool:
+    """``num_envs`` copies of ``task`` stepping together; see the module docstring."""
+
+    def __init__(self, task: str, num_envs: int, seed: int, *, render_final: bool = False,
+                 keep_obs: bool = True, backend: str | None = None, num_workers: int | None = None,
+                 **env_kwargs: Any):
+        if num_envs < 1:
+            raise ValueError("num_envs must be >= 1")
+        self.task, self.num_envs, self.seed = task, num_envs, seed
+        self.backend = backend or ("sync" if num_envs == 1 else "process")
+        if self.backend not in ("sync", "process"):
+            raise ValueError(f"backend must be 'sync' or 'process', got {self.backend!r}")
+        self._closed = False
+        if self.backend == "sync":
+            self._runners = [_EpisodeRunner(task, env_kwargs, render_final, keep_obs)
+                             for _ in range(num_envs)]
+            e = self._runners[0].env
+            info = (e.obs_dim, e.act_dim, e.max_episode_steps, e.has_success)
+        else:
+            ctx = mp.get_context("spawn")
+            workers = min(num_workers or num_envs, num_envs)
+            # contiguous blocks of envs per worker: env i lives in worker i // ceil(N / workers)
+            per = -(-num_envs // workers)
+            self._counts = [min(per, num_envs - k) for k in range(0, num_envs, per)]
+            self._conns, self._procs = [], []
+            for count in self._counts:
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(child, task, env_kwargs, render_final, keep_obs,
+                                                      count), daemon=True)
+                p.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(p)
+            info = [self._recv(i) for i in range(len(self._conns))][0]
+        self.obs_dim, self.act_dim, self.max_episode_steps, self.has_success = info
+
+    def _recv(self, i: int):
+        try:
+            status, payload = self._conns[i].recv()
+        except EOFError as e:
+            raise RuntimeError(f"env worker {i} of {self.task!r} died") from e
+        if status == "error":
+            raise RuntimeError(f"env worker {i} of {self.task!r} failed:\n{payload}")
+        return payload
+
+    def _call(self, cmd: str, args: list[Any]) -> list[Any]:
+        if self.backend == "sync":
+            return [getattr(r, cmd)(a) for r, a in zip(self._runners, args, strict=True)]
+        k = 0
+        for c, n in zip(self._conns, self._counts, strict=True):
+            c.send((cmd, args[k:k + n]))
+            k += n
+        return [x for i in range(len(self._conns)) for x in self._recv(i)]
+
+    def reset(self) -> np.ndarray:
+        """Reset env ``i`` with seed ``seed + i``; returns ``[N, obs_dim]``."""
+        return np.stack(self._call("reset", [self.seed + i for i in range(self.num_envs)]))
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step every env with ``actions[N, act_dim]`` (in ``[-1, 1]``)."""
+        actions = np.asarray(actions, np.float32)
+        if actions.shape != (self.num_envs, self.act_dim):
+            raise ValueError(f"actions must be [{self.num_envs}, {self.act_dim}], got {actions.shape}")
+        out = self._call("step", list(actions))
+        obs, nobs, r, te, tr, su, recs = zip(*out, strict=True)
+        return StepResult(obs=np.stack(obs), next_obs=np.stack(nobs), reward=np.asarray(r, np.float32),
+                          terminated=np.asarray(te), truncated=np.asarray(tr),
+                          success=np.asarray(su, np.float32),
+                          episodes=[(i, rec) for i, rec in enumerate(recs) if rec is not None])
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self.backend == "sync":
+            for r in self._runners:
+                r.env.close()
+            return
+        for c in self._conns:
+            try:
+                c.send(("close", None))
+                c.recv()
+            except (OSError, EOFError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+
+    def __enter__(self) -> EnvPool:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass

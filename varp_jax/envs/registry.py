@@ -1,0 +1,87 @@
+"""Task names -> environment constructors.
+
+Short names: ``drawer-open``, ``soccer``, ``sweep-into`` (MetaWorld v3), ``walker`` (DMC
+walker-walk), ``cheetah`` (DMC cheetah-run). Also accepted: any MetaWorld v3 single-task name
+(``"pick-place-v3"`` or ``"pick-place"``) and any dm_control suite ``"domain-task"``
+(``"hopper-hop"``). Users add their own with :func:`register`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from varp_jax.envs.base import Env
+
+ALIASES: dict[str, str] = {
+    "drawer-open": "drawer-open-v3",
+    "soccer": "soccer-v3",
+    "sweep-into": "sweep-into-v3",
+    "walker": "walker-walk",
+    "cheetah": "cheetah-run",
+}
+PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
+_CUSTOM: dict[str, Callable[..., Env]] = {}
+
+
+class UnknownTaskError(ValueError):
+    """Raised for a task name that no registry knows; the message lists the known ones."""
+
+
+def register(name: str, constructor: Callable[..., Env], *, overwrite: bool = False) -> None:
+    """Register ``constructor(**kwargs) -> Env`` under ``name`` (e.g. a user's own MuJoCo task)."""
+    if name in _CUSTOM and not overwrite:
+        raise ValueError(f"task {name!r} is already registered (pass overwrite=True)")
+    _CUSTOM[name] = constructor
+
+
+def canonical_name(name: str) -> str:
+    """The registry's full name for ``name`` (alias resolved, ``-v3`` added for MetaWorld)."""
+    if name in _CUSTOM:
+        return name
+    name = ALIASES.get(name, name)
+    from varp_jax.envs.metaworld_env import metaworld_names
+
+    mw = metaworld_names()
+    if name in mw:
+        return name
+    if f"{name}-v3" in mw:
+        return f"{name}-v3"
+    from varp_jax.envs.dmc_env import dmc_names
+
+    if name in dmc_names():
+        return name
+    raise UnknownTaskError(
+        f"unknown task {name!r}. Known: {', '.join(PAPER_TASKS)} (the paper's tasks); any MetaWorld v3 "
+        f"task ({', '.join(mw[:5])}, ... {len(mw)} in all); any dm_control suite domain-task "
+        f"({', '.join(dmc_names()[:5])}, ...)" + (f"; registered: {', '.join(sorted(_CUSTOM))}"
+                                                 if _CUSTOM else ""))
+
+
+def family(name: str) -> str:
+    """``"metaworld"``, ``"dmc"`` or ``"custom"`` for a task name."""
+    full = canonical_name(name)
+    if full in _CUSTOM:
+        return "custom"
+    return "metaworld" if full.endswith("-v3") else "dmc"
+
+
+def make_env(name: str, **kwargs: Any) -> Env:
+    """Build the environment for task ``name``.
+
+    Keyword arguments: ``width``, ``height`` (render size, default 224), ``camera`` (a
+    :class:`~varp_jax.envs.base.CameraSpec`, default: the task's sketch camera), ``shadows``
+    (default False: 3x faster rendering), ``action_repeat`` (DMC only, default 1).
+    """
+    full = canonical_name(name)
+    if full in _CUSTOM:
+        return _CUSTOM[full](**kwargs)
+    if full.endswith("-v3"):
+        from varp_jax.envs.metaworld_env import MetaWorldEnv
+
+        kwargs.pop("action_repeat", None)
+        return MetaWorldEnv(full, **kwargs)
+    from varp_jax.envs.dmc_env import DMCEnv
+
+    domain, task = full.split("-", 1)
+    return DMCEnv(domain, task, **kwargs)
