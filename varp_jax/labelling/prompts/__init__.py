@@ -1,0 +1,85 @@
+"""Versioned prompt templates and per-task goal texts for the VLM labellers (data files).
+
+Templates are ``<name>.txt`` files in this folder with ``{goal}`` / ``{analysis}`` /
+``{sketch_note}`` placeholders (substituted with ``str.replace``, so braces in goal texts are
+safe). ``PROMPT_VERSION`` is recorded in every label-cache record; bump it (and add new files)
+whenever the wording changes, so old cache entries are never reused for a new prompt.
+Goal texts are ``goals/<task>.txt``.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+PROMPT_DIR = Path(__file__).resolve().parent
+GOAL_DIR = PROMPT_DIR / "goals"
+PROMPT_VERSION = "v1"
+
+
+class UnknownTaskError(KeyError):
+    """No goal text file for a task (the message lists the available ones)."""
+
+    def __str__(self) -> str:  # KeyError would repr() the message
+        return str(self.args[0])
+
+
+def load_prompt(name: str, version: str = PROMPT_VERSION) -> str:
+    """Text of the template ``<kind>_<version>_<rest>.txt``, e.g. ``load_prompt("preference_label")``.
+
+    ``name`` is the file name without version, e.g. ``"preference_analysis_sketch"`` ->
+    ``preference_v1_analysis_sketch.txt``; ``"score"`` -> ``score_v1.txt``.
+    """
+    kind, _, rest = name.partition("_")
+    fname = f"{kind}_{version}" + (f"_{rest}" if rest else "") + ".txt"
+    path = PROMPT_DIR / fname
+    if not path.is_file():
+        raise FileNotFoundError(f"prompt template {fname} not found in {PROMPT_DIR}")
+    return path.read_text(encoding="utf-8").strip("\n")
+
+
+def available_goals() -> list[str]:
+    """Task names that have a goal file."""
+    return sorted(p.stem for p in GOAL_DIR.glob("*.txt"))
+
+
+def canonical_task(task: str) -> str:
+    """``"soccer-v3"`` / ``"metaworld/Soccer-V2"`` -> ``"soccer"`` (lower case, version suffix dropped)."""
+    name = task.strip().lower().rsplit("/", 1)[-1]
+    return re.sub(r"-v\d+$", "", name)
+
+
+def load_goal(task: str, goal: str | None = None, goal_file: str | Path | None = None) -> str:
+    """The goal text for ``task``.
+
+    Args:
+        task: task name; ``-vN`` suffixes are stripped before looking up ``goals/<task>.txt``.
+        goal: a custom goal string; overrides the file lookup.
+        goal_file: a path to a custom goal text file; overrides the lookup (not ``goal``).
+
+    Raises:
+        UnknownTaskError: no goal file for the task and no custom goal given.
+    """
+    if goal is not None:
+        text = goal.strip()
+    elif goal_file is not None:
+        text = Path(goal_file).read_text(encoding="utf-8").strip()
+    else:
+        path = GOAL_DIR / f"{canonical_task(task)}.txt"
+        if not path.is_file():
+            raise UnknownTaskError(
+                f"no VLM goal text for task {task!r} (looked for {path.name} in {GOAL_DIR}); "
+                f"available: {', '.join(available_goals())}. Pass a custom goal string "
+                f"(goal=...) or a goal text file (goal_file=...)."
+            )
+        text = path.read_text(encoding="utf-8").strip()
+    if not text:
+        raise ValueError(f"empty goal text for task {task!r}")
+    return text
+
+
+def fill(template: str, **fields: str) -> str:
+    """Substitute ``{name}`` placeholders without ``str.format`` (goal texts may contain braces)."""
+    for key, value in fields.items():
+        template = template.replace("{" + key + "}", value)
+    return template

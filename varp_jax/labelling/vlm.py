@@ -1,0 +1,313 @@
+"""VLM preference labeller (two-stage RL-VLM-F protocol, as adopted by VARP) and the factory.
+
+Stage 1 (analysis) shows image 1 (segment a) and image 2 (segment b) with the task's goal and
+asks for a description of each and a comparison against the goal; stage 2 (labelling) sends
+that analysis back and asks for one number: 0 = image 1 better, 1 = image 2 better, -1 = no
+difference / cannot tell. With ``mode="sketch"`` (VARP) the images are final frames with the
+trajectory sketch drawn on them and the prompt explains the sketch; with ``mode="final"``
+(RL-VLM-F) they are plain final frames.
+
+Every paid query is appended to ``<run_dir>/labels.jsonl`` (and to the shared cache, if
+configured) before its label is used, so reruns and resumed runs never pay twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
+from varp_jax.labelling.cache import LabelStore, image_digest, query_key
+from varp_jax.labelling.parsing import parse_label
+from varp_jax.labelling.prompts import PROMPT_VERSION, fill, load_goal, load_prompt
+from varp_jax.labelling.vlm_client import ChatClient, ChatReply, QueryFailed, Stats, VLMConfig, encode_image
+
+log = logging.getLogger(__name__)
+MODES = ("sketch", "final")
+BUDGET_MESSAGE = (
+    "VLM budget exhausted ({why}): further pairs get -1; training continues with the labels it has"
+)
+
+
+def vlm_to_label(raw: int | None, swapped: bool = False) -> float:
+    """Map the VLM's answer (0 = image 1, 1 = image 2, -1 / None = none) to our label for (a, b).
+
+    ``swapped`` means image 1 showed segment b and image 2 segment a.
+    """
+    if raw not in (0, 1):
+        return NO_PREFERENCE
+    return float(1 - raw) if swapped else float(raw)
+
+
+class _VLMLabellerBase:
+    """Shared machinery: client, label stores, budget, stats and the threaded batch runner."""
+
+    kind = "base"
+
+    def __init__(self, mode: str, task: str, cfg: VLMConfig, run_dir: str | Path,
+                 goal: str | None = None, goal_file: str | Path | None = None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.mode, self.task, self.cfg = mode, task, cfg
+        self.needs_images: str | None = mode
+        self.name = f"vlm-{self.kind}-{mode}"
+        self.goal = load_goal(task, goal=goal, goal_file=goal_file)
+        self.run_dir = Path(run_dir)
+        self._stats = Stats()
+        self.client = ChatClient(cfg, self._stats)  # raises VLMKeyError before any file is touched
+        self.store = LabelStore(self.run_dir / "labels.jsonl", fsync=cfg.fsync)
+        self.shared = None
+        if cfg.cache_dir is not None:
+            self.shared = LabelStore(Path(cfg.cache_dir).expanduser() / "labels.jsonl", fsync=cfg.fsync)
+        self._lock = threading.Lock()
+        paid = [r for r in self.store.records() if not r.get("from_shared_cache")]
+        self._run_queries = len(paid)
+        self._run_cost = float(sum(r.get("cost_usd", 0.0) for r in paid))
+        self.budget_exhausted = False
+        self._check_budget()
+
+    # -- cache -----------------------------------------------------------------------------------
+    def _key(self, images: Sequence[np.ndarray], extra: dict) -> str:
+        payload = {"kind": self.kind, "mode": self.mode, "prompt_version": PROMPT_VERSION,
+                   "prompts": self._prompt_texts(), "goal": self.goal, "model": self.cfg.model,
+                   "temperature": self.cfg.temperature, "image_size": self.cfg.image_size,
+                   "image_detail": self.cfg.image_detail, "images": [image_digest(i) for i in images],
+                   **extra}
+        return query_key(payload)
+
+    def _prompt_texts(self) -> list[str]:
+        raise NotImplementedError
+
+    def _lookup(self, key: str) -> dict | None:
+        rec = self.store.get(key)
+        if rec is None and self.shared is not None and (rec := self.shared.get(key)) is not None:
+            self._stats.inc("shared_cache_hits")
+            self.store.put({**rec, "from_shared_cache": True})
+        if rec is not None:
+            self._stats.inc("cache_hits")
+        return rec
+
+    def _save(self, rec: dict) -> None:
+        self.store.put(rec)
+        if self.shared is not None:
+            self.shared.put(rec)
+
+    # -- budget ----------------------------------------------------------------------------------
+    def _check_budget(self) -> bool:
+        cfg, why = self.cfg, None
+        if cfg.max_queries is not None and self._run_queries >= cfg.max_queries:
+            why = f"max_queries={cfg.max_queries} reached"
+        elif cfg.max_cost_usd is not None and self._run_cost >= cfg.max_cost_usd:
+            why = f"${self._run_cost:.4f} spent, max_cost_usd={cfg.max_cost_usd}"
+        if why and not self.budget_exhausted:
+            self.budget_exhausted = True
+            log.warning(BUDGET_MESSAGE.format(why=why))
+        return self.budget_exhausted
+
+    def _reserve(self) -> bool:
+        """Claim the budget for one new query; False (and counted) if the budget is spent."""
+        with self._lock:
+            if self._check_budget():
+                self._stats.inc("budget_skipped")
+                return False
+            self._run_queries += 1
+            return True
+
+    def _account(self, reply: ChatReply, rec: dict) -> None:
+        cost = self.cfg.cost(reply.prompt_tokens, reply.completion_tokens)
+        rec["prompt_tokens"] = rec.get("prompt_tokens", 0) + reply.prompt_tokens
+        rec["completion_tokens"] = rec.get("completion_tokens", 0) + reply.completion_tokens
+        rec["cost_usd"] = rec.get("cost_usd", 0.0) + cost
+        rec["latency_s"] = rec.get("latency_s", 0.0) + reply.latency_s
+        rec["requests"] = rec.get("requests", 0) + reply.requests
+        self._stats.inc("prompt_tokens", reply.prompt_tokens)
+        self._stats.inc("completion_tokens", reply.completion_tokens)
+        self._stats.inc("cost_usd", cost)
+        with self._lock:
+            self._run_cost += cost
+
+    def _new_record(self, key: str, images: Sequence[np.ndarray], **fields: object) -> dict:
+        return {"key": key, "kind": self.kind, "mode": self.mode, "task": self.task, "goal": self.goal,
+                "prompt_version": PROMPT_VERSION, "model": self.cfg.model,
+                "params": {"temperature": self.cfg.temperature, "image_size": self.cfg.image_size,
+                           "image_detail": self.cfg.image_detail},
+                "image_digests": [image_digest(i) for i in images],
+                "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **fields}
+
+    def _image_parts(self, images: Sequence[np.ndarray], names: Sequence[str]) -> list[dict]:
+        parts: list[dict] = []
+        for name, img in zip(names, images, strict=True):
+            parts.append({"type": "text", "text": f"{name}:"})
+            parts.append({"type": "image_url", "image_url": {"url": encode_image(img, self.cfg.image_size),
+                                                             "detail": self.cfg.image_detail}})
+        return parts
+
+    # -- batch runner ----------------------------------------------------------------------------
+    def _run_jobs(self, jobs: dict[str, Callable[[], dict | None]]) -> dict[str, dict | None]:
+        """Run uncached queries ``key -> job`` on the thread pool, with a progress bar."""
+        out: dict[str, dict | None] = {}
+        if not jobs:
+            return out
+        bar = tqdm(total=len(jobs), desc=self.name, unit="query", disable=not self.cfg.progress, leave=False)
+        pool = ThreadPoolExecutor(max_workers=max(1, self.cfg.concurrency))
+        try:
+            futures = {pool.submit(self._guarded, job): key for key, job in jobs.items()}
+            for fut in as_completed(futures):
+                out[futures[fut]] = fut.result()
+                bar.update(1)
+                bar.set_postfix_str(f"${self._stats.get('cost_usd'):.4f} (run ${self._run_cost:.4f})")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+            bar.close()
+        return out
+
+    def _guarded(self, job: Callable[[], dict | None]) -> dict | None:
+        if not self._reserve():
+            return None
+        try:
+            rec = job()
+        except QueryFailed:
+            self._stats.inc("failed_queries")
+            return None
+        self._stats.inc("queries")
+        self._save(rec)
+        return rec
+
+    def _finish(self, labels: np.ndarray) -> np.ndarray:
+        self._stats.inc("labels", len(labels))
+        self._stats.inc("no_preference", int(np.sum(labels == NO_PREFERENCE)))
+        return labels
+
+    def stats(self) -> dict[str, float | bool]:
+        """Counters for logging: requests, retries, cache hits, parse failures, -1s, tokens, cost."""
+        d: dict[str, float | bool] = {k: 0 for k in (
+            "requests", "retries", "timeouts", "rate_limited", "server_errors", "malformed_responses",
+            "queries", "cache_hits", "shared_cache_hits", "parse_retries", "parse_failures",
+            "failed_queries", "budget_skipped", "swap_inconsistent", "labels", "no_preference",
+            "prompt_tokens", "completion_tokens")}
+        d["cost_usd"] = 0.0
+        d.update(self._stats.as_dict())
+        d.update(run_queries=self._run_queries, run_cost_usd=self._run_cost,
+                 budget_exhausted=self.budget_exhausted, bad_cache_lines=self.store.n_bad_lines)
+        return d
+
+    def close(self) -> None:
+        """Release the HTTP client and the store's file descriptors."""
+        self.client.close()
+        self.store.close()
+        if self.shared is not None:
+            self.shared.close()
+
+
+class VLMPreferenceLabeller(_VLMLabellerBase):
+    """Two-stage VLM preference labeller (``needs_images`` = ``mode``)."""
+
+    kind = "preference"
+
+    def __init__(self, mode: str, task: str, cfg: VLMConfig, run_dir: str | Path, **goal_kw: object) -> None:
+        super().__init__(mode, task, cfg, run_dir, **goal_kw)  # type: ignore[arg-type]
+        self._analysis_t = load_prompt(f"preference_analysis_{mode}")
+        self._label_t = load_prompt("preference_label")
+        self._reask_t = load_prompt("preference_reask")
+
+    def _prompt_texts(self) -> list[str]:
+        return [self._analysis_t, self._label_t, self._reask_t,
+                f"label_stage_images={self.cfg.label_stage_images}",
+                f"max_tokens={self.cfg.max_tokens_analysis},{self.cfg.max_tokens_label}"]
+
+    def _query(self, key: str, img1: np.ndarray, img2: np.ndarray, order: str) -> dict:
+        """Both stages for (image 1, image 2); returns the record (``label`` in the VLM's order)."""
+        images = self._image_parts([img1, img2], ["Image 1", "Image 2"])
+        rec = self._new_record(key, [img1, img2], order=order)
+        prompt1 = fill(self._analysis_t, goal=self.goal)
+        r1 = self.client.chat([{"role": "user", "content": [{"type": "text", "text": prompt1}, *images]}],
+                              self.cfg.max_tokens_analysis)
+        self._account(r1, rec)
+        rec["analysis"] = r1.text
+        prompt2 = fill(self._label_t, goal=self.goal, analysis=r1.text)
+        content2: list[dict] = [{"type": "text", "text": prompt2}]
+        if self.cfg.label_stage_images:
+            content2 += images
+        messages = [{"role": "user", "content": content2}]
+        replies, label = [], None
+        for attempt in range(self.cfg.max_parse_retries + 1):
+            if attempt:
+                self._stats.inc("parse_retries")
+                messages += [{"role": "assistant", "content": replies[-1]},
+                             {"role": "user", "content": self._reask_t}]
+            r2 = self.client.chat(messages, self.cfg.max_tokens_label)
+            self._account(r2, rec)
+            replies.append(r2.text)
+            if (label := parse_label(r2.text)) is not None:
+                break
+        if label is None:
+            self._stats.inc("parse_failures")
+        rec.update(label_replies=replies, label=-1 if label is None else label, parse_failed=label is None)
+        return rec
+
+    def label(self, pairs: Sequence[QueryPair]) -> np.ndarray:
+        """Labels ``[N]`` in {0, 1, -1} for the pairs (cached answers first, then new queries)."""
+        orders = ("ab", "ba") if self.cfg.swap_check else ("ab",)
+        keys: list[dict[str, str]] = []
+        found: dict[str, dict | None] = {}
+        jobs: dict[str, Callable[[], dict | None]] = {}
+        for p in pairs:
+            if p.image_a is None or p.image_b is None:
+                raise ValueError(f"{self.name} needs image_a and image_b ({self.mode} images) on every pair")
+            per = {}
+            for order in orders:
+                i1, i2 = (p.image_a, p.image_b) if order == "ab" else (p.image_b, p.image_a)
+                key = self._key([i1, i2], {})
+                per[order] = key
+                if key in found or key in jobs:
+                    continue
+                if (rec := self._lookup(key)) is not None:
+                    found[key] = rec
+                else:
+                    jobs[key] = lambda k=key, a=i1, b=i2, o=order: self._query(k, a, b, o)
+            keys.append(per)
+        found.update(self._run_jobs(jobs))
+        labels = np.full(len(pairs), NO_PREFERENCE, dtype=np.float64)
+        for i, per in enumerate(keys):
+            got = [vlm_to_label((found.get(k) or {}).get("label"), swapped=(o == "ba"))
+                   for o, k in per.items()]
+            if len(set(got)) == 1:
+                labels[i] = got[0]
+            else:
+                self._stats.inc("swap_inconsistent")
+        return self._finish(labels)
+
+
+def make_vlm_labeller(kind: str, mode: str, task: str, cfg: VLMConfig | None = None,
+                      run_dir: str | Path = ".", goal: str | None = None,
+                      goal_file: str | Path | None = None) -> _VLMLabellerBase:
+    """Build a VLM labeller.
+
+    Args:
+        kind: ``"preference"`` (two-stage pairwise query) or ``"score"`` (per-image 0..1 score).
+        mode: ``"sketch"`` (VARP: final frame + trajectory sketch) or ``"final"`` (plain final frame).
+        task: task name (``"soccer"`` or ``"soccer-v3"``), selects ``prompts/goals/<task>.txt``.
+        cfg: client, cache and budget settings (defaults: gpt-4o on the OpenAI API).
+        run_dir: the run directory; the label store is ``<run_dir>/labels.jsonl``.
+        goal: custom goal text (instead of the task's goal file).
+        goal_file: path to a custom goal text file.
+
+    Raises:
+        VLMKeyError: the API-key environment variable is not set.
+        UnknownTaskError: no goal file for ``task`` and no custom goal.
+    """
+    cfg = cfg or VLMConfig()
+    if kind == "preference":
+        return VLMPreferenceLabeller(mode, task, cfg, run_dir, goal=goal, goal_file=goal_file)
+    if kind == "score":
+        from varp_jax.labelling.vlm_score import VLMScoreLabeller
+
+        return VLMScoreLabeller(mode, task, cfg, run_dir, goal=goal, goal_file=goal_file)
+    raise ValueError(f"kind must be 'preference' or 'score', got {kind!r}")
