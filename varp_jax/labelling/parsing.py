@@ -14,6 +14,17 @@ import re
 
 VALID_LABELS = (-1, 0, 1)
 
+
+def vlm_to_label(raw: int | None, swapped: bool = False) -> float:
+    """Map the VLM's answer (0 = image 1, 1 = image 2, -1 / None = none) to our label for (a, b).
+
+    Our convention (``base.py``): 0 = segment a preferred, 1 = b preferred, -1 = discard. Image 1
+    shows a and image 2 shows b, unless ``swapped`` (the order-swap check's second query).
+    """
+    if raw not in (0, 1):
+        return -1.0
+    return float(1 - raw) if swapped else float(raw)
+
 _NUM = r"(-\s?1|\+?0|\+?1)(?!\w|\.\d)"
 # "label: 0", "final answer is 1", "preference = -1", "my answer would be: 0"
 _EXPLICIT = re.compile(

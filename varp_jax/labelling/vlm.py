@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
 from varp_jax.labelling.cache import LabelStore, image_digest, query_key
-from varp_jax.labelling.parsing import parse_label
+from varp_jax.labelling.parsing import parse_label, vlm_to_label
 from varp_jax.labelling.prompts import PROMPT_VERSION, fill, load_goal, load_prompt
 from varp_jax.labelling.vlm_client import ChatClient, ChatReply, QueryFailed, Stats, VLMConfig, encode_image
 
@@ -34,16 +34,6 @@ MODES = ("sketch", "final")
 BUDGET_MESSAGE = (
     "VLM budget exhausted ({why}): further pairs get -1; training continues with the labels it has"
 )
-
-
-def vlm_to_label(raw: int | None, swapped: bool = False) -> float:
-    """Map the VLM's answer (0 = image 1, 1 = image 2, -1 / None = none) to our label for (a, b).
-
-    ``swapped`` means image 1 showed segment b and image 2 segment a.
-    """
-    if raw not in (0, 1):
-        return NO_PREFERENCE
-    return float(1 - raw) if swapped else float(raw)
 
 
 class _VLMLabellerBase:
@@ -72,6 +62,8 @@ class _VLMLabellerBase:
         self._run_cost = float(sum(r.get("cost_usd", 0.0) for r in paid))
         self.budget_exhausted = False
         self._check_budget()
+        if cfg.prices() == (0.0, 0.0):
+            log.info("no price known for model %s: its cost is reported as 0 USD", cfg.model)
 
     # -- cache -----------------------------------------------------------------------------------
     def _key(self, images: Sequence[np.ndarray], extra: dict) -> str:
