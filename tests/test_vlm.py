@@ -7,6 +7,7 @@ the client's protocol, retries, parsing, label mapping, cache, budget and key ha
 from __future__ import annotations
 
 import base64
+import logging
 import sys
 import time
 from collections.abc import Iterator
@@ -19,7 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vlm_server import ScriptedServer, hang, is_label_stage, malformed, reply, status, two_stage  # noqa: E402
 
-from varp_jax.labelling.base import QueryPair  # noqa: E402
+from varp_jax.labelling.base import Labeller, QueryPair  # noqa: E402
 from varp_jax.labelling.prompts import UnknownTaskError, available_goals, load_goal  # noqa: E402
 from varp_jax.labelling.vlm import make_vlm_labeller  # noqa: E402
 from varp_jax.labelling.vlm_client import VLMConfig, VLMKeyError, VLMRequestError  # noqa: E402
@@ -62,7 +63,7 @@ def assert_key_not_in(folder: Path) -> None:
 def test_vlm_two_stage_protocol_and_requests(server: ScriptedServer, tmp_path: Path) -> None:
     server.push(reply("Image 1: drawer shut. Image 2: drawer open. Image 2 is closer."), reply("1"))
     lab = make_vlm_labeller("preference", "sketch", "drawer-open-v3", config(server), tmp_path)
-    assert lab.needs_images == "sketch" and lab.name == "vlm-preference-sketch"
+    assert lab.needs_images == "sketch" and lab.name == "vlm-preference-sketch" and isinstance(lab, Labeller)
     assert lab.label(make_pairs(1)).tolist() == [1.0]
     (r1, r2) = server.chat_requests
     for r in (r1, r2):
@@ -236,7 +237,10 @@ def test_vlm_auth_error_is_fatal_and_key_free(server: ScriptedServer, tmp_path: 
     assert KEY_ENV in str(err.value) and FAKE_KEY not in str(err.value) and FAKE_KEY not in repr(lab.client)
 
 
-def test_vlm_key_never_written_to_run_dir(server: ScriptedServer, tmp_path: Path) -> None:
+def test_vlm_key_never_written_to_run_dir(server: ScriptedServer, tmp_path: Path,
+                                          caplog: pytest.LogCaptureFixture,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    caplog.set_level(logging.DEBUG)
     server.push(status(429, {"Retry-After": "0"}), reply("analysis"), reply("nonsense"), reply("1"))
     server.default = two_stage("0")
     cfg = config(server, swap_check=True, cache_dir=str(tmp_path / "c"))
@@ -244,6 +248,8 @@ def test_vlm_key_never_written_to_run_dir(server: ScriptedServer, tmp_path: Path
     lab.label(make_pairs(3))
     assert FAKE_KEY not in str(lab.stats()) and len(server.chat_requests) > 0
     assert_key_not_in(tmp_path)
+    out = capsys.readouterr()
+    assert FAKE_KEY not in caplog.text + out.out + out.err and "retry" in caplog.text
 
 
 def test_vlm_goal_texts(tmp_path: Path) -> None:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import email.utils
+import time
+
 import pytest
 
 from varp_jax.labelling.parsing import parse_label, parse_score
 from varp_jax.labelling.vlm import vlm_to_label
+from varp_jax.labelling.vlm_client import VLMConfig, _retry_after
 from varp_jax.labelling.vlm_score import scores_to_label
 
 LABEL_CASES = [
@@ -62,3 +66,18 @@ def test_vlm_scores_to_label() -> None:
     assert scores_to_label(0.2, 0.9) == 1.0
     assert scores_to_label(0.5, 0.5) == -1.0
     assert scores_to_label(None, 0.5) == -1.0 and scores_to_label(0.5, None) == -1.0
+
+
+def test_vlm_retry_after_header_forms() -> None:
+    assert _retry_after({"retry-after": "2"}) == 2.0
+    assert _retry_after({"retry-after-ms": "250", "retry-after": "9"}) == 0.25
+    date = email.utils.formatdate(time.time() + 30, usegmt=True)
+    assert 25 <= _retry_after({"retry-after": date}) <= 31
+    assert _retry_after({"retry-after": "soon"}) is None and _retry_after({}) is None
+
+
+def test_vlm_price_lookup() -> None:
+    assert VLMConfig().prices() == (2.50, 10.00)
+    assert VLMConfig(model="gpt-4o-mini-2024-07-18").prices() == (0.15, 0.60)  # longest prefix
+    assert VLMConfig(model="llava").prices() == (0.0, 0.0)
+    assert VLMConfig(model="llava", price_usd_per_1m=(1.0, 2.0)).cost(1_000_000, 500_000) == 2.0

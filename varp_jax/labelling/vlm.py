@@ -181,6 +181,7 @@ class _VLMLabellerBase:
         """Counters for logging: requests, retries, cache hits, parse failures, -1s, tokens, cost."""
         d: dict[str, float | bool] = {k: 0 for k in (
             "requests", "retries", "timeouts", "rate_limited", "server_errors", "malformed_responses",
+            "connection_errors", "client_errors",
             "queries", "cache_hits", "shared_cache_hits", "parse_retries", "parse_failures",
             "failed_queries", "budget_skipped", "swap_inconsistent", "labels", "no_preference",
             "prompt_tokens", "completion_tokens")}
