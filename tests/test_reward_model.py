@@ -1,0 +1,193 @@
+"""Tests for the VARP/PEBBLE reward model (tiny nets)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from jax.test_util import check_grads
+
+from varp_jax import reward_model as rm
+
+CFG = rm.RewardConfig(hidden=(16, 16), batch_size=8, epochs=3, agent_num_segments=4)
+D, A = 3, 2
+
+
+def _batch(rng, n=10, t=6, labels=None):
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    y = rng.integers(0, 2, n).astype(np.float32) if labels is None else np.asarray(labels, np.float32)
+    m = np.ones((n, t), np.float32)
+    return rm.PrefBatch(f(n, t, D), f(n, t, A), m, f(n, t, D), f(n, t, A), m, y, np.ones(n, np.float32))
+
+
+def _member(state, i=0):
+    return jax.tree.map(lambda x: x[i], state.params)
+
+
+def _plain_bt(params, prefs):
+    """PEBBLE's loss written independently: 2-way softmax cross-entropy over (R_a, R_b)."""
+    r = lambda o, a: rm._net_from_params(params).apply(params, jnp.concatenate([o, a], -1))[..., 0].sum(-1)
+    logits = jnp.stack([r(prefs.obs_a, prefs.act_a), r(prefs.obs_b, prefs.act_b)], -1)
+    return jnp.mean(-jnp.sum(jax.nn.log_softmax(logits) * jax.nn.one_hot(prefs.label.astype(int), 2), -1))
+
+
+def test_two_pair_bt_by_hand(monkeypatch):
+    # Per-step reward = obs[..., 0]. Pair 1: R_a = 1, R_b = 3, y = 1 -> -log sigmoid(2) = 0.126928.
+    # Pair 2: R_a = 2, R_b = 0, y = 0.5 -> 0.5*softplus(2) + 0.5*softplus(-2)
+    #   = 0.5*2.126928 + 0.5*0.126928 = 1.126928. Mean = 0.626928.
+    monkeypatch.setattr(rm, "step_rewards", lambda p, o, a: o[..., 0])
+    obs_a = jnp.array([[[0.5], [0.5]], [[1.0], [1.0]]])
+    obs_b = jnp.array([[[1.0], [2.0]], [[0.0], [0.0]]])
+    z, m = jnp.zeros((2, 2, 1)), jnp.ones((2, 2))
+    prefs = rm.PrefBatch(obs_a, z, m, obs_b, z, m, jnp.array([1.0, 0.5]), jnp.ones(2))
+    assert float(rm.varp_loss({}, prefs, None, 0.0)) == pytest.approx(0.626928, abs=1e-5)
+    # Agent term alone on segments with returns 2 and 4: lam * mean(-R) = 0.1 * -3.
+    pol = rm.Segments(jnp.array([[[1.0], [1.0]], [[2.0], [2.0]]]), z, m)
+    assert float(rm.varp_loss({}, prefs, pol, 0.1)) == pytest.approx(0.626928 - 0.3, abs=1e-5)
+
+
+def test_lam_zero_is_pebble():
+    rng = np.random.default_rng(0)
+    st = rm.init(jax.random.key(0), D, A, CFG)
+    prefs = _batch(rng)
+    pol = rm.Segments(*_batch(rng)[:3])
+    p = _member(st)
+    np.testing.assert_allclose(rm.varp_loss(p, prefs, pol, 0.0), _plain_bt(p, prefs), rtol=1e-6)
+    assert rm.varp_loss(p, prefs, pol, 0.0) == rm.varp_loss(p, prefs, None, 0.0)
+
+
+def test_varp_loss_gradients_float64():
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(1)
+        st = rm.init(jax.random.key(1), D, A, CFG)
+        p = jax.tree.map(lambda x: x[0].astype(jnp.float64), st.params)
+        prefs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), _batch(rng, n=4, t=3))
+        prefs = prefs._replace(label=jnp.array([0.0, 1.0, 0.5, 1.0]))
+        pol = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), rm.Segments(*_batch(rng, n=3, t=5)[:3]))
+        check_grads(lambda q: rm.varp_loss(q, prefs, pol, 0.3), (p,), order=1, modes=("rev",),
+                    atol=1e-5, rtol=1e-5)
+        check_grads(lambda q: rm.varp_loss(q, prefs, pol, 0.3, normalise=True), (p,), order=1,
+                    modes=("rev",), atol=1e-5, rtol=1e-5)
+
+
+def test_mask_ignores_padding():
+    rng = np.random.default_rng(2)
+    p = _member(rm.init(jax.random.key(2), D, A, CFG))
+    b = _batch(rng, n=4, t=6)
+    mask = np.ones((4, 6), np.float32)
+    mask[:, 4:] = 0
+    short = rm.PrefBatch(b.obs_a[:, :4], b.act_a[:, :4], mask[:, :4], b.obs_b[:, :4], b.act_b[:, :4],
+                         mask[:, :4], b.label, b.weight)
+    garbage = b._replace(obs_a=b.obs_a.copy(), mask_a=mask, mask_b=mask)
+    garbage.obs_a[:, 4:] = 1e3
+    np.testing.assert_allclose(rm.varp_loss(p, garbage, None, 0.0), rm.varp_loss(p, short, None, 0.0),
+                               rtol=1e-6)
+
+
+def test_agent_term_raises_policy_return():
+    rng = np.random.default_rng(3)
+    p = _member(rm.init(jax.random.key(3), D, A, CFG))
+    pol = rm.Segments(*_batch(rng, n=8, t=10)[:3])
+    empty = _batch(rng, n=1)._replace(weight=jnp.zeros(1))  # no preference signal at all
+    ret = lambda q: float(jnp.mean(rm.segment_returns(q, *pol)))
+    before = ret(p)
+    tx = optax.adam(1e-2)
+    opt = tx.init(p)
+    grad = jax.jit(jax.grad(rm.varp_loss))
+    for _ in range(50):
+        g = grad(p, empty, pol, 1.0)
+        u, opt = tx.update(g, opt)
+        p = optax.apply_updates(p, u)
+    assert ret(p) > before + 1.0
+    assert ret(p) <= 10.0  # tanh bound: at most T * 1
+
+
+def test_members_differ_and_train_learns():
+    rng = np.random.default_rng(4)
+    st = rm.init(jax.random.key(4), D, A, CFG)
+    k0 = st.params["params"]["Dense_0"]["kernel"]
+    assert not np.allclose(k0[0], k0[1]) and not np.allclose(k0[1], k0[2])
+    b = _batch(rng, n=64, t=5)
+    y = (b.obs_b[..., 0].sum(-1) > b.obs_a[..., 0].sum(-1)).astype(np.float32)
+    b = b._replace(label=y)
+    x = rng.normal(size=(20, D)).astype(np.float32), rng.normal(size=(20, A)).astype(np.float32)
+    r = np.asarray(rm.member_predict(st.params, *x))
+    assert r.shape == (3, 20) and not np.allclose(r[0], r[1])
+    np.testing.assert_allclose(rm.predict(st.params, *x), r.mean(0), rtol=1e-5, atol=1e-6)
+    acc0 = rm.accuracy(st.params, b)["ensemble"]
+    cfg = rm.RewardConfig(hidden=(16, 16), batch_size=16, epochs=60, lr=3e-3, lam=0.0)
+    st2, info = rm.train(st, b, None, jax.random.key(5), cfg)
+    assert int(info["epochs"]) >= 1 and int(st2.step) > 0
+    assert rm.accuracy(st2.params, b)["ensemble"] > max(acc0, 0.85)
+
+
+def test_train_with_agent_term_and_update():
+    rng = np.random.default_rng(5)
+    st = rm.init(jax.random.key(6), D, A, CFG)
+    b = _batch(rng, n=11, t=4)  # 11 pairs: padded to 16, partial last minibatch
+    pol = rm.Segments(*_batch(rng, n=5, t=7)[:3])
+    st2, info = rm.train(st, b, pol, jax.random.key(7), CFG, epochs=2)
+    assert int(info["epochs"]) == 2 and int(st2.step) == 4  # 2 epochs x ceil(11/8) minibatches
+    st3, m = rm.update(st, b, pol, jax.random.key(8), CFG)
+    assert m["loss"].shape == (3,) and np.all(np.isfinite(m["loss"])) and int(st3.step) == 1
+
+
+def test_member_predict_chunked_matches():
+    st = rm.init(jax.random.key(9), D, A, CFG)
+    rng = np.random.default_rng(6)
+    o, a = rng.normal(size=(1000, D)).astype(np.float32), rng.normal(size=(1000, A)).astype(np.float32)
+    np.testing.assert_allclose(rm.member_predict(st.params, o, a, chunk=96),
+                               rm.member_predict(st.params, o, a), rtol=1e-5, atol=1e-6)
+
+
+def _cheetah_rollouts(seed: int, n_eps: int, steps: int):
+    """Open-loop sinusoid gaits (the 8 best of 30 random ones) with random scale/noise, plus 5
+    pure-random-action episodes: gives a spread of true returns. ``[E,T,17]``, ``[E,T,6]``, ``[E,T]``."""
+    from dm_control import suite
+
+    env = suite.load("cheetah", "run", task_kwargs={"random": seed})
+    rng = np.random.default_rng(seed)
+
+    def run(g, n, noise, scale):
+        amp, freq, phase, bias = g
+        ts, out = env.reset(), ([], [], [])
+        for t in range(n):
+            obs = np.concatenate([v.ravel() for v in ts.observation.values()])
+            act = np.clip(scale * (bias + amp * np.sin(freq * t + phase)) + noise * rng.normal(size=6), -1, 1)
+            ts = env.step(act)
+            for lst, v in zip(out, (obs, act, ts.reward), strict=True):
+                lst.append(v)
+        return [np.asarray(x, np.float32) for x in out]
+
+    gaits = [(rng.uniform(0.5, 1, 6), rng.uniform(0.1, 0.6), rng.uniform(0, 6.28, 6), rng.uniform(-.3, .3, 6))
+             for _ in range(30)]
+    best = sorted(gaits, key=lambda g: -run(g, 100, 0.0, 1.0)[2].sum())[:8]
+    eps = [run(best[i % 8], steps, rng.uniform(0, 0.5), rng.uniform(0, 1)) for i in range(n_eps - 5)]
+    eps += [run(best[0], steps, 1.0, 0.0) for _ in range(5)]
+    perm = rng.permutation(len(eps))
+    return [np.stack([eps[i][k] for i in perm]) for k in range(3)]
+
+
+def test_oracle_labels_cheetah_heldout_accuracy():
+    """Oracle labels on 50-step cheetah-run segments; held-out pairs come from unseen episodes."""
+    from varp_jax.labelling.scripted import make_teacher
+
+    obs, act, rew = _cheetah_rollouts(0, 60, 400)
+    rng = np.random.default_rng(1)
+    teacher = make_teacher("oracle", 0)
+
+    def pairs(eps, n):
+        e = rng.choice(eps, (n, 2))
+        idx = rng.integers(0, obs.shape[1] - 50, (n, 2))[..., None] + np.arange(50)
+        g = lambda x, k: x[e[:, k][:, None], idx[:, k]]
+        y = teacher.label_rewards(list(g(rew, 0)), list(g(rew, 1)))
+        m = np.ones((n, 50), np.float32)
+        return rm.PrefBatch(g(obs, 0), g(act, 0), m, g(obs, 1), g(act, 1), m, y, np.ones(n, np.float32))
+
+    train, held_out = pairs(np.arange(45), 1000), pairs(np.arange(45, 60), 500)
+    cfg = rm.RewardConfig(hidden=(64, 64), lam=0.0, epochs=40)
+    state = rm.init(jax.random.key(0), obs.shape[-1], act.shape[-1], cfg)
+    state, _ = rm.train(state, train, None, jax.random.key(1), cfg)
+    acc = rm.accuracy(state.params, held_out)["ensemble"]
+    print(f"cheetah held-out accuracy {acc:.3f}")
+    assert acc >= 0.9

@@ -1,0 +1,298 @@
+"""Ensemble reward model r_nu(s, a) trained with the VARP objective (PEBBLE/B-Pref when ``lam = 0``).
+
+Shapes: ``E`` ensemble members, ``B`` pairs, ``T`` steps per segment, ``M`` policy segments,
+``d`` obs dim, ``a`` action dim. Labels follow :mod:`varp_jax.labelling.base`: ``y`` is the index
+of the preferred segment (0 = a, 1 = b, 0.5 = equal) and the BCE target for ``sigmoid(R_b - R_a)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from varp_jax.networks import MLP, concat
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward-model hyper-parameters (defaults: B-Pref ``train_PEBBLE.yaml`` / ``reward_model.py``)."""
+
+    ensemble_size: int = 3
+    """Number of independently initialised members (B-Pref: 3)."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden widths; LeakyReLU between layers, tanh on the scalar output (B-Pref ``gen_net``)."""
+    lr: float = 3e-4
+    """Adam learning rate (B-Pref ``reward_lr``)."""
+    batch_size: int = 128
+    """Pairs per reward-training minibatch (B-Pref ``train_batch_size = 128``)."""
+    epochs: int = 200
+    """Max passes over the preference buffer per feedback session (B-Pref ``reward_update``)."""
+    early_stop_acc: float = 0.97
+    """Stop the epochs early once the ensemble's training accuracy exceeds this (B-Pref: 0.97)."""
+    lam: float = 0.01
+    """Weight of the agent term L_agent. The paper gives no value; 0 reproduces PEBBLE exactly."""
+    normalise_by_length: bool = False
+    """Use per-step mean instead of summed reward as the segment return (see ``varp_loss``)."""
+    agent_segment_length: int = 50
+    """Length of the policy segments drawn from recent episodes for L_agent."""
+    agent_num_segments: int = 32
+    """Policy segments per minibatch (per member) for L_agent."""
+    predict_chunk: int = 65536
+    """Rows per chunk in ``predict``/``member_predict`` (bounds activation memory)."""
+
+
+class PrefBatch(NamedTuple):
+    """Labelled pairs: obs ``[B,T,d]``, act ``[B,T,a]``, masks ``[B,T]``, label ``[B]``, weight ``[B]``."""
+
+    obs_a: jax.Array
+    act_a: jax.Array
+    mask_a: jax.Array
+    obs_b: jax.Array
+    act_b: jax.Array
+    mask_b: jax.Array
+    label: jax.Array
+    weight: jax.Array
+
+
+class Segments(NamedTuple):
+    """Policy segments: obs ``[M,T,d]``, act ``[M,T,a]``, mask ``[M,T]`` (1 = real step)."""
+
+    obs: jax.Array
+    act: jax.Array
+    mask: jax.Array
+
+
+@flax.struct.dataclass
+class RewardState:
+    """Stacked member parameters (leading axis ``E``), Adam state and number of gradient steps."""
+
+    params: dict
+    opt_state: optax.OptState
+    step: jax.Array
+
+
+def make_net(hidden: tuple[int, ...]) -> MLP:
+    """The member network: ``[..., d + a] -> [..., 1]`` in ``[-1, 1]``."""
+    return MLP(hidden=tuple(hidden), out_dim=1, activation=nn.leaky_relu, output_activation=jnp.tanh)
+
+
+def _net_from_params(params: dict) -> MLP:
+    """Rebuild the member MLP from the (possibly stacked) parameter shapes."""
+    layers = sorted(params["params"], key=lambda n: int(n.split("_")[-1]))
+    return make_net(tuple(params["params"][n]["kernel"].shape[-1] for n in layers[:-1]))
+
+
+def step_rewards(params: dict, obs: jax.Array, act: jax.Array) -> jax.Array:
+    """One member: ``[..., d]``, ``[..., a]`` -> ``[...]`` rewards in ``[-1, 1]``."""
+    return _net_from_params(params).apply(params, concat(obs, act))[..., 0]
+
+
+def segment_returns(params: dict, obs: jax.Array, act: jax.Array, mask: jax.Array | None = None,
+                    normalise: bool = False) -> jax.Array:
+    """One member: ``[N,T,d]``, ``[N,T,a]``, ``[N,T]`` -> ``[N]`` masked sum (or mean) of rewards."""
+    r = step_rewards(params, obs, act)
+    mask = jnp.ones(r.shape, r.dtype) if mask is None else mask.astype(r.dtype)
+    ret = jnp.sum(r * mask, axis=-1)
+    return ret / jnp.maximum(jnp.sum(mask, axis=-1), 1.0) if normalise else ret
+
+
+def loss_terms(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
+               normalise: bool = False) -> tuple[jax.Array, dict]:
+    """``varp_loss`` plus its parts ``{"bt", "agent", "logits"}`` (for metrics)."""
+    logits = (segment_returns(params, prefs.obs_b, prefs.act_b, prefs.mask_b, normalise)
+              - segment_returns(params, prefs.obs_a, prefs.act_a, prefs.mask_a, normalise))
+    ce = optax.losses.sigmoid_binary_cross_entropy(logits=logits, labels=prefs.label)
+    w = prefs.weight.astype(ce.dtype)
+    bt = jnp.sum(ce * w) / jnp.maximum(jnp.sum(w), 1.0)
+    if policy_segments is None:
+        agent = jnp.zeros_like(bt)
+    else:
+        ret = segment_returns(params, policy_segments.obs, policy_segments.act, policy_segments.mask,
+                              normalise)
+        agent = jnp.mean(-ret)
+    return bt + lam * agent, {"bt": bt, "agent": agent, "logits": logits}
+
+
+def varp_loss(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
+              normalise: bool = False) -> jax.Array:
+    """L_VARP = L_VLM + L_agent for ONE member (paper eq:varp_loss), a differentiable scalar.
+
+    * L_VLM (eq:vlm_loss): Bradley-Terry cross-entropy on the summed segment rewards,
+      ``BCE(logits = R_b - R_a, labels = y)`` averaged over pairs (weighted by ``prefs.weight``;
+      padding pairs have weight 0). Our ``y`` is the index of the preferred segment, so
+      ``y_paper = 1 - y`` (the paper writes ``y = 1`` for "a preferred"); ``y = 0.5`` gives the
+      "equal" soft target. ``R = sum_t mask_t r_nu(s_t, a_t)`` supports variable-length segments.
+    * L_agent (eq:agent_loss): ``lam * mean_{policy segments}(-sum_t r_nu(s_t, a_t))``.
+      Because r_nu = tanh(.) is in [-1, 1], this term lies in ``[-lam*T, lam*T]``: minimising it
+      can only push r_nu toward +1 on the policy's states; it is bounded and cannot diverge.
+    * ``normalise=True`` divides every return by its number of real steps (per-step mean),
+      for both terms. ``lam = 0`` gives exactly the PEBBLE/B-Pref loss.
+
+    Args: ``params`` one member's params; ``prefs`` a :class:`PrefBatch` ``[B, T, ...]``;
+    ``policy_segments`` :class:`Segments` ``[M, T', ...]`` or ``None`` (no agent term).
+    """
+    return loss_terms(params, prefs, policy_segments, lam, normalise)[0]
+
+
+def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
+    # Adam is element-wise, so one Adam over the stacked params == an independent Adam per member.
+    return optax.adam(cfg.lr)
+
+
+def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> RewardState:
+    """Initialise ``cfg.ensemble_size`` members from independent keys; params stacked on axis 0."""
+    net = make_net(cfg.hidden)
+    dummy = jnp.zeros((1, obs_dim + act_dim), jnp.float32)
+    params = jax.vmap(net.init, in_axes=(0, None))(jax.random.split(key, cfg.ensemble_size), dummy)
+    return RewardState(params=params, opt_state=_optimizer(cfg).init(params), step=jnp.zeros((), jnp.int32))
+
+
+def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig
+          ) -> tuple[RewardState, dict]:
+    """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``."""
+    grad_fn = jax.value_and_grad(loss_terms, has_aux=True)
+    in_axes = (0, 0, None if pol_e is None else 0, None, None)
+    (loss, aux), grads = jax.vmap(grad_fn, in_axes=in_axes)(
+        state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    hard = (prefs_e.label != 0.5) & (prefs_e.weight > 0)
+    correct = jnp.sum(((aux["logits"] > 0) == (prefs_e.label > 0.5)) & hard, axis=-1)  # [E]
+    metrics = {"loss": loss, "bt": aux["bt"], "agent": aux["agent"], "correct": correct,
+               "n_hard": jnp.sum(hard, axis=-1)}
+    return RewardState(params=params, opt_state=opt_state, step=state.step + 1), metrics
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def update(state: RewardState, pref_batch: PrefBatch, policy_batch: Segments | None, key: jax.Array,
+           cfg: RewardConfig) -> tuple[RewardState, dict]:
+    """One gradient step on a shared batch ``[B, ...]``; each member sees its own bootstrap resample
+    (indices drawn with replacement from ``key``). Returns per-member metrics ``[E]``."""
+    n = pref_batch.label.shape[0]
+    idx = jax.random.randint(key, (cfg.ensemble_size, n), 0, n)
+    prefs_e = jax.tree.map(lambda x: x[idx], pref_batch)
+    pol_e = None if policy_batch is None else jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (cfg.ensemble_size, *x.shape)), policy_batch)
+    return _step(state, prefs_e, pol_e, cfg)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _train(state: RewardState, prefs: PrefBatch, n_valid: jax.Array, policy: Segments | None,
+           key: jax.Array, cfg: RewardConfig, epochs: jax.Array) -> tuple[RewardState, dict]:
+    n_pad = prefs.label.shape[0]
+    e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
+    nb_max = -(-n_pad // bs)
+    nb = (n_valid + bs - 1) // bs
+    valid = jnp.arange(n_pad) < n_valid
+
+    def epoch(carry):
+        state, key, ep, _, _ = carry
+        key, kp, kq = jax.random.split(key, 3)
+        # Per-member permutation of the valid pairs (B-Pref shuffles per member); invalid sort last.
+        u = jnp.where(valid[None], jax.random.uniform(kp, (e, n_pad)), 2.0)
+        perm = jnp.argsort(u, axis=-1)
+        perm = jnp.pad(perm, ((0, 0), (0, nb_max * bs - n_pad)))  # pads point at invalid slot 0..
+        pos_ok = jnp.arange(nb_max * bs) < n_valid
+        idx = perm.reshape(e, nb_max, bs).transpose(1, 0, 2)  # [nb, E, bs]
+        ok = pos_ok.reshape(nb_max, bs)
+        m = cfg.agent_num_segments
+        pol_idx = None if policy is None else jax.random.randint(
+            kq, (nb_max, e, m), 0, policy.obs.shape[0])
+
+        def minibatch(state, xs):
+            j, i, w, pi = xs
+            prefs_e = jax.tree.map(lambda x: x[i], prefs)
+            prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None].astype(prefs_e.weight.dtype))
+            pol_e = None if policy is None else jax.tree.map(lambda x: x[pi], policy)
+
+            def do(s):
+                s2, mt = _step(s, prefs_e, pol_e, cfg)
+                return s2, (mt["correct"], mt["n_hard"], mt["loss"])
+
+            def skip(s):
+                zi = jnp.zeros((e,), jnp.int32)
+                return s, (zi, zi, jnp.zeros((e,), jnp.float32))
+
+            return jax.lax.cond(j < nb, do, skip, state)
+
+        xs = (jnp.arange(nb_max), idx, ok, pol_idx)
+        state, (corr, nh, loss) = jax.lax.scan(minibatch, state, xs)
+        acc = jnp.sum(corr) / jnp.maximum(jnp.sum(nh), 1)
+        return state, key, ep + 1, acc, jnp.sum(loss) / (nb * e)
+
+    def cond(carry):
+        return (carry[2] < epochs) & (carry[3] <= cfg.early_stop_acc)
+
+    zero = jnp.zeros((), jnp.float32)
+    carry = (state, key, jnp.zeros((), jnp.int32), zero, zero)
+    state, _, ep, acc, loss = jax.lax.while_loop(cond, epoch, carry)
+    return state, {"epochs": ep, "train_acc": acc, "loss": loss}
+
+
+def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Segments | None,
+          key: jax.Array, cfg: RewardConfig, epochs: int | None = None) -> tuple[RewardState, dict]:
+    """B-Pref ``train_reward`` epochs in ONE device call: ``while`` over epochs (stops early when the
+    training accuracy exceeds ``cfg.early_stop_acc``) of a ``scan`` over minibatches of
+    ``cfg.batch_size`` pairs, each member on its own permutation of the buffer; each minibatch also
+    draws ``cfg.agent_num_segments`` policy segments per member for L_agent (``None``: no agent term).
+    The buffer is padded to a power of two (weight 0) so recompiles happen only log2(N) times.
+    Returns the new state and ``{"epochs", "train_acc", "loss"}`` (last epoch)."""
+    n = int(np.shape(pref_buffer_arrays.label)[0])
+    if n == 0:
+        return state, {"epochs": 0, "train_acc": float("nan"), "loss": float("nan")}
+    n_pad = max(1 << (n - 1).bit_length(), 1)
+    pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]), np.float32)])
+    prefs = PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays))
+    if policy_segments is not None:
+        policy_segments = Segments(*(jnp.asarray(x) for x in policy_segments))
+    epochs = cfg.epochs if epochs is None else epochs
+    return _train(state, prefs, jnp.asarray(n), policy_segments, key, cfg, jnp.asarray(epochs))
+
+
+@partial(jax.jit, static_argnames=("chunk",))
+def member_predict(params: dict, obs: jax.Array, act: jax.Array, chunk: int = 65536) -> jax.Array:
+    """Per-member rewards: stacked params, ``[N,d]``, ``[N,a]`` -> ``[E, N]`` (chunked over N)."""
+    n = obs.shape[0]
+    f = jax.vmap(step_rewards, in_axes=(0, None, None))
+    if n <= chunk:
+        return f(params, obs, act)
+    k = -(-n // chunk)
+    padn = lambda x: jnp.pad(x, ((0, k * chunk - n), (0, 0))).reshape(k, chunk, x.shape[-1])
+    r = jax.lax.map(lambda xa: f(params, xa[0], xa[1]), (padn(obs), padn(act)))  # [k, E, chunk]
+    return jnp.moveaxis(r, 1, 0).reshape(r.shape[1], k * chunk)[:, :n]
+
+
+@jax.jit
+def predict(params: dict, obs: jax.Array, act: jax.Array) -> jax.Array:
+    """Ensemble-mean reward for relabelling: ``[N,d]``, ``[N,a]`` -> ``[N]``."""
+    return jnp.mean(member_predict(params, obs, act), axis=0)
+
+
+@jax.jit
+def pref_probs(params: dict, obs_a: jax.Array, act_a: jax.Array, mask_a: jax.Array, obs_b: jax.Array,
+               act_b: jax.Array, mask_b: jax.Array) -> jax.Array:
+    """Per-member ``P(b > a) = sigmoid(R_b - R_a)``: segments ``[N,T,...]`` -> ``[E, N]``."""
+    def ret(o, a, m):
+        n, t = m.shape
+        r = member_predict(params, o.reshape(n * t, -1), a.reshape(n * t, -1)).reshape(-1, n, t)
+        return jnp.sum(r * m[None], axis=-1)
+    return jax.nn.sigmoid(ret(obs_b, act_b, mask_b) - ret(obs_a, act_a, mask_a))
+
+
+def accuracy(params: dict, prefs: PrefBatch) -> dict:
+    """Accuracy on hard-labelled pairs (label 0/1): ``{"ensemble": mean-prob, "members": [E]}``."""
+    p = np.asarray(pref_probs(params, prefs.obs_a, prefs.act_a, prefs.mask_a, prefs.obs_b, prefs.act_b,
+                              prefs.mask_b))
+    y = np.asarray(prefs.label)
+    hard = y != 0.5
+    members = ((p > 0.5) == (y > 0.5))[:, hard].mean(axis=1)
+    ens = float(((p.mean(0) > 0.5) == (y > 0.5))[hard].mean())
+    return {"ensemble": ens, "members": members}
