@@ -1,0 +1,72 @@
+"""Train one run: ``python -m experiments.run --task soccer [--method varp] [--labeller scripted]``.
+
+Every field of :class:`varp_jax.config.RunConfig` is a flag (``--help`` lists them with their help
+texts). Bad input is refused with a clear message and exit code 2 before any work starts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import tyro
+
+from varp_jax.config import RunConfig
+
+
+def check(cfg: RunConfig):
+    """Resolve presets and refuse bad input early. Returns the resolved config."""
+    from varp_jax.envs import UnknownTaskError
+    from varp_jax.train import resolve
+
+    try:
+        r = resolve(cfg)
+    except (UnknownTaskError, ValueError) as e:
+        raise SystemExit(f"error: {e}") from None
+    if r.labeller == "vlm" and not os.environ.get(cfg.api_key_env):
+        raise SystemExit(f"error: --labeller vlm needs an API key in the environment variable "
+                         f"{cfg.api_key_env} (set it, or name another with --api-key-env); "
+                         f"or run offline with --labeller scripted (ground-truth preferences).")
+    out = Path(r.out)
+    if (out / "config.json").exists() and not cfg.resume:
+        raise SystemExit(f"error: {out} already holds a run; pass --resume to continue it or choose "
+                         f"another --out")
+    if cfg.resume and (out / "config.json").exists():
+        old = json.loads((out / "config.json").read_text())
+        if old.get("task") != r.task or old.get("run", {}).get("method") != cfg.method:
+            was = f"{old.get('task')}/{old.get('run', {}).get('method')}"
+            raise SystemExit(f"error: {out} holds a run of {was}, not {r.task}/{cfg.method}")
+    return r
+
+
+def main(cfg: RunConfig) -> dict:
+    r = check(cfg)
+    if r.labeller == "vlm":
+        who = f"VLM {cfg.vlm_model} ({'images with sketches' if r.images == 'sketch' else 'final frames'})"
+    elif r.labeller == "none":
+        who = "none (SAC on the true reward)"
+    else:
+        who = f"scripted teacher '{r.labeller}' (ground-truth preferences, no API calls)"
+    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}, {r.steps:,} steps, seed {cfg.seed}")
+    print(f"labeller: {who}")
+    if r.labeller != "vlm" and cfg.method in ("varp", "rlvlmf", "vlm-score"):
+        print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "
+              f"[--vlm-model gpt-4o --vlm-base-url URL])")
+    print(f"run directory: {r.out}")
+    out = Path(r.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(r.to_json(), indent=2))
+    from varp_jax.train import Trainer
+
+    summary = Trainer(r).run()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    print(json.dumps({k: summary[k] for k in summary if k in (
+        "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(RunConfig, description=__doc__))
+    sys.exit(0)

@@ -1,0 +1,85 @@
+"""The run configuration: one frozen dataclass, parsed by ``tyro`` in ``experiments/run.py``.
+
+Fields left at ``None`` take the preset of the task and method (``experiments/presets.py`` holds
+the table, with the source of every number); :func:`varp_jax.train.resolve` fills them in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+Method = Literal["varp", "rlvlmf", "vlm-score", "pebble", "sac"]
+LabellerName = Literal["auto", "scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic",
+                       "vlm"]
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run needs. ``python -m experiments.run --help`` lists these fields."""
+
+    task: str = "soccer"
+    """Task: drawer-open, soccer, sweep-into, walker, cheetah, any MetaWorld v3 task or dm_control
+    domain-task."""
+    method: Method = "varp"
+    """varp: sketched images + agent term; rlvlmf: final frames, lam=0; vlm-score: the score labeller;
+    pebble: lam=0 with fixed-length segments; sac: the true reward, no preferences."""
+    labeller: LabellerName = "auto"
+    """Who labels pairs. auto: a VLM when the method uses one and the API key is set, else the scripted
+    teacher (ground-truth preferences). scripted/oracle: ground truth; stochastic, mistake, skip, equal,
+    myopic: B-Pref's noisy teachers; vlm: the vision-language model."""
+    lam: float | None = None
+    """Weight of the agent term L_agent (0 = PEBBLE / RL-VLM-F). None: the method's preset."""
+    steps: int | None = None
+    """Environment steps of the run. None: the task's preset (MetaWorld 1M, DMC 500k)."""
+    seed: int = 0
+    """Seed of the environments, networks and query sampling."""
+    out: str | None = None
+    """Run directory. None: runs/<task>-<method>-s<seed>."""
+    resume: bool = False
+    """Continue the run in --out from its latest checkpoint (labels already paid for are reused)."""
+    num_envs: int | None = None
+    """Parallel environments (worker processes). None: preset."""
+    seed_steps: int | None = None
+    """Steps of uniformly random actions at the start (B-Pref num_seed_steps). None: preset."""
+    unsup_steps: int | None = None
+    """Steps of PEBBLE's unsupervised (state-entropy) pre-training after the seed steps. None: preset."""
+    num_interact: int | None = None
+    """Environment steps between feedback sessions. None: preset."""
+    reward_batch: int | None = None
+    """Queries per feedback session. None: preset."""
+    max_feedback: int | None = None
+    """Total query budget. None: preset."""
+    segment: Literal["auto", "window", "episode"] = "auto"
+    """Segments shown to the labeller: window (50 steps, PEBBLE) or episode (whole episodes, VARP).
+    auto: preset."""
+    selection: Literal["auto", "uniform", "disagreement", "entropy"] = "auto"
+    """Query selection rule (B-Pref). auto: preset."""
+    utd: float = 1.0
+    """SAC gradient steps per environment step."""
+    update_every: int = 50
+    """Pool steps between fused SAC calls (each call runs update_every * num_envs * utd steps in one scan)."""
+    eval_every: int | None = None
+    """Steps between evaluations with the deterministic policy. None: preset."""
+    eval_episodes: int = 10
+    """Episodes per evaluation."""
+    checkpoint_every: int | None = None
+    """Steps between checkpoints. None: preset."""
+    log_every: int = 5000
+    """Steps between metrics.jsonl rows."""
+    small: bool = False
+    """Tiny networks and batches (for smoke tests on a CPU), same loop."""
+    image_size: int = 224
+    """Width and height of the frames rendered for the labeller."""
+    vlm_model: str = "gpt-4o"
+    """Model name at the OpenAI-compatible endpoint."""
+    vlm_base_url: str | None = None
+    """Base URL of an OpenAI-compatible endpoint (vLLM, Ollama, Gemini); None: OpenAI."""
+    api_key_env: str = "OPENAI_API_KEY"
+    """Environment variable that holds the API key (the key is never printed or stored)."""
+    max_cost_usd: float = 5.0
+    """Stop querying the VLM once this much has been spent (training goes on with the labels it has)."""
+    max_queries: int | None = None
+    """Stop querying the VLM after this many requests."""
+    progress: bool = True
+    """Show a progress bar."""

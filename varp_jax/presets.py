@@ -1,0 +1,69 @@
+"""Per task family and method presets, as data (one table), with the source of every number.
+
+Sources:
+* ``BPref-mw``: rll-research/BPref ``scripts/sweep_into/10000/oracle/run_PEBBLE.sh`` (Meta-world:
+  1M steps, num_unsup_steps 9000, num_interact 5000, max_feedback 10000, reward_batch 50,
+  reward_update 10, batch 512, 3x256).
+* ``BPref-walker``: BPref ``scripts/walker_walk/1000/oracle/run_PEBBLE.sh`` (500k steps,
+  num_unsup_steps 9000, num_interact 20000, max_feedback 1000, reward_batch 100, reward_update 50).
+* ``BPref-cfg``: BPref ``config/train_PEBBLE.yaml`` (num_seed_steps 1000, segment 50, eval 10 episodes).
+* ``ours``: the VARP paper gives no value; chosen here and stated as such.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# family -> field -> value. Sources in the comments.
+FAMILY: dict[str, dict[str, Any]] = {
+    "metaworld": dict(
+        steps=1_000_000,  # BPref-mw
+        seed_steps=1000,  # BPref-cfg
+        unsup_steps=9000,  # BPref-mw
+        num_interact=5000,  # BPref-mw
+        reward_batch=50,  # BPref-mw
+        max_feedback=10000,  # BPref-mw
+        reward_epochs=10,  # BPref-mw reward_update
+        num_envs=16,  # ours: one env per core of the GPU machine
+        eval_every=50_000,  # ours
+        checkpoint_every=100_000,  # ours
+    ),
+    "dmc": dict(
+        steps=500_000,  # BPref-walker
+        seed_steps=1000,  # BPref-cfg
+        unsup_steps=9000,  # BPref-walker
+        num_interact=20000,  # BPref-walker
+        reward_batch=100,  # BPref-walker
+        max_feedback=1000,  # BPref-walker
+        reward_epochs=50,  # BPref-walker reward_update
+        num_envs=16,  # ours
+        eval_every=25_000,  # ours
+        checkpoint_every=100_000,  # ours
+    ),
+}
+
+# method -> what it changes. lam for varp: ours (the paper gives none).
+METHOD: dict[str, dict[str, Any]] = {
+    "varp": dict(lam=0.01, segment="episode", images="sketch", labeller_kind="preference", unsup=True),
+    "rlvlmf": dict(lam=0.0, segment="episode", images="final", labeller_kind="preference", unsup=True),
+    "vlm-score": dict(lam=0.0, segment="episode", images="final", labeller_kind="score", unsup=True),
+    "pebble": dict(lam=0.0, segment="window", images=None, labeller_kind=None, unsup=True),
+    "sac": dict(lam=0.0, segment=None, images=None, labeller_kind=None, unsup=False),
+}
+
+# Tiny sizes for smoke runs on a CPU (--small): same loop, small networks and schedule.
+SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(32, 32), reward_batch_size=16,
+                             seed_steps=200, unsup_steps=200, num_interact=500, reward_batch=8,
+                             max_feedback=64, reward_epochs=3, num_envs=2, eval_every=1000,
+                             checkpoint_every=1000)
+
+
+def preset(family: str, method: str, small: bool = False) -> dict[str, Any]:
+    """The merged preset of a task family (``metaworld``/``dmc``/``custom``) and a method."""
+    if method not in METHOD:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHOD)}")
+    out = dict(FAMILY.get(family, FAMILY["metaworld"]))
+    out.update(METHOD[method])
+    if small:
+        out.update(SMALL)
+    return out

@@ -1,0 +1,172 @@
+"""What a run writes: checkpoints (orbax, atomic), metrics (JSON lines + TensorBoard), labels.
+
+Checkpoints: ``checkpoints/step_<N>/`` holds ``jax/`` (orbax: SAC and reward-model parameters,
+optimiser states, the PRNG key) and ``host.pkl`` (replay buffer, preference buffer, episode
+store, query schedule, numpy RNG, counters). A checkpoint is written under a temporary name and
+renamed into place only when complete, then ``LATEST`` is replaced atomically, so a crash while
+writing never leaves a broken latest checkpoint. The two newest are kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class NonFiniteError(RuntimeError):
+    """A loss became NaN or inf; the run stops and the last good checkpoint stays intact."""
+
+
+class Checkpointer:
+    """Atomic periodic checkpoints under ``root`` (see module docstring)."""
+
+    def __init__(self, root: str | Path, keep: int = 2):
+        self.root, self.keep = Path(root), keep
+
+    def latest(self) -> Path | None:
+        f = self.root / "LATEST"
+        if not f.exists():
+            return None
+        p = self.root / f.read_text().strip()
+        return p if (p / "host.pkl").exists() else None
+
+    def save(self, step: int, jax_state: Any, host_state: dict[str, Any]) -> Path:
+        import orbax.checkpoint as ocp
+
+        self.root.mkdir(parents=True, exist_ok=True)
+        final = self.root / f"step_{step:09d}"
+        tmp = self.root / f".tmp_step_{step:09d}_{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        ckptr = ocp.StandardCheckpointer()
+        ckptr.save((tmp / "jax").absolute(), jax_state)
+        ckptr.wait_until_finished()
+        with open(tmp / "host.pkl", "wb") as f:
+            pickle.dump(host_state, f, protocol=pickle.HIGHEST_PROTOCOL)
+            f.flush()
+            os.fsync(f.fileno())
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        latest_tmp = self.root / ".LATEST.tmp"
+        latest_tmp.write_text(final.name)
+        os.replace(latest_tmp, self.root / "LATEST")
+        for old in sorted(self.root.glob("step_*"))[:-self.keep]:
+            shutil.rmtree(old, ignore_errors=True)
+        return final
+
+    def restore(self, like_jax_state: Any) -> tuple[Any, dict[str, Any]]:
+        """``(jax_state, host_state)`` of the latest checkpoint; ``like_jax_state`` gives the structure."""
+        import jax
+        import orbax.checkpoint as ocp
+
+        path = self.latest()
+        if path is None:
+            raise FileNotFoundError(f"no checkpoint under {self.root}")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like_jax_state)
+        jax_state = ocp.StandardCheckpointer().restore((path / "jax").absolute(), abstract)
+        with open(path / "host.pkl", "rb") as f:
+            host = pickle.load(f)
+        return jax_state, host
+
+
+class MetricsLog:
+    """``<kind>.jsonl`` files (``metrics``, ``eval``) plus TensorBoard events in ``tb/``."""
+
+    def __init__(self, out: str | Path, tensorboard: bool = True):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self._tb = SummaryWriter(str(self.out / "tb"))
+            except ImportError:  # optional on machines without tensorboardX
+                self._tb = None
+
+    def write(self, kind: str, row: dict[str, Any]) -> None:
+        row = {"time": time.time(), **row}
+        with open(self.out / f"{kind}.jsonl", "a") as f:
+            f.write(json.dumps(row, default=_jsonable) + "\n")
+        if self._tb is not None:
+            for k, v in row.items():
+                if isinstance(v, int | float) and k not in ("step", "time") and np.isfinite(v):
+                    self._tb.add_scalar(f"{kind}/{k}", v, row["step"])
+
+    def truncate_after(self, step: int) -> None:
+        """Drop rows logged after ``step`` (a resumed run re-logs them; nothing is duplicated)."""
+        for path in self.out.glob("*.jsonl"):
+            if path.name == "labels.jsonl":
+                continue
+            keep = []
+            for line in path.read_text().splitlines():
+                try:
+                    if json.loads(line).get("step", 0) <= step:
+                        keep.append(line)
+                except json.JSONDecodeError:
+                    continue  # a torn last line from the crash
+            path.write_text("".join(x + "\n" for x in keep))
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    return str(x)
+
+
+def make_labeller(r: Any, out: Path):
+    """The labeller a resolved run asks for (scripted teachers, or a VLM through the client)."""
+    if r.labeller == "vlm":
+        from varp_jax.labelling.vlm import make_vlm_labeller
+        from varp_jax.labelling.vlm_client import VLMConfig
+
+        cfg = VLMConfig(model=r.run.vlm_model, base_url=r.run.vlm_base_url, api_key_env=r.run.api_key_env,
+                        max_cost_usd=r.run.max_cost_usd, max_queries=r.run.max_queries)
+        return make_vlm_labeller(r.labeller_kind, r.images, r.task, cfg, run_dir=out)
+    from varp_jax.labelling.scripted import make_teacher
+
+    kind = "oracle" if r.labeller == "scripted" else r.labeller
+    teacher = make_teacher(kind, seed=r.run.seed)
+    teacher.name = r.labeller
+    return teacher
+
+
+def _pair_key(pairs: Any, i: int, labeller: str) -> str:
+    h = hashlib.sha256(labeller.encode())
+    for side in (pairs.a, pairs.b):
+        for k in ("obs", "act", "mask"):
+            h.update(np.ascontiguousarray(side[k][i]).tobytes())
+    return h.hexdigest()
+
+
+def label_cached(labeller: Any, queries: list, pairs: Any, out: Path) -> np.ndarray:
+    """Labels for ``queries``. Scripted teachers' answers are stored in ``labels.jsonl`` keyed by a
+    hash of the two segments, so a resumed run re-uses them instead of asking again; VLM
+    labellers keep their own store (same file) and cache."""
+    if getattr(labeller, "needs_images", None) is not None:
+        return np.asarray(labeller.label(queries), np.float32)
+    from varp_jax.labelling.cache import LabelStore
+
+    store = LabelStore(out / "labels.jsonl")
+    keys = [_pair_key(pairs, i, labeller.name) for i in range(len(queries))]
+    todo = [i for i, k in enumerate(keys) if store.get(k) is None]
+    if todo:
+        fresh = np.asarray(labeller.label([queries[i] for i in todo]), np.float32)
+        for i, y in zip(todo, fresh, strict=True):
+            store.put({"key": keys[i], "labeller": labeller.name, "label": float(y), "time": time.time(),
+                       "true_return_a": queries[i].true_return_a, "true_return_b": queries[i].true_return_b})
+    labels = np.asarray([store.get(k)["label"] for k in keys], np.float32)
+    store.close()
+    return labels

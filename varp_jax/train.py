@@ -1,0 +1,405 @@
+"""The training loop: the paper's Algorithm 1 on PEBBLE's schedule.
+
+collect (EnvPool) -> at episode ends keep path, frame, camera -> every ``num_interact`` steps:
+select pairs, label (scripted teacher or VLM), drop -1, train the reward model with the VARP
+objective, relabel the replay buffer -> fused SAC updates. PEBBLE's unsupervised (state-entropy)
+pre-training runs between the seed steps and the first feedback session.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.tree_util import Partial
+
+from varp_jax import reward_model as rm
+from varp_jax import sac
+from varp_jax.config import RunConfig
+from varp_jax.entropy import knn_distance
+from varp_jax.envs import canonical_name, family
+from varp_jax.envs.pool import EnvPool
+from varp_jax.preferences import (
+    EpisodeStore,
+    FeedbackConfig,
+    FeedbackSchedule,
+    PreferenceBuffer,
+    select_queries,
+)
+from varp_jax.presets import preset
+from varp_jax.replay import ReplayBuffer
+from varp_jax.run_io import Checkpointer, MetricsLog, NonFiniteError, label_cached, make_labeller
+
+SCRIPTED = ("scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic")
+
+
+@dataclasses.dataclass(frozen=True)
+class Resolved:
+    """A :class:`RunConfig` with every preset filled in (written to ``config.json``)."""
+
+    run: RunConfig
+    task: str
+    family: str
+    out: str
+    labeller: str
+    lam: float
+    steps: int
+    num_envs: int
+    seed_steps: int
+    unsup_steps: int
+    images: str | None
+    labeller_kind: str | None
+    eval_every: int
+    checkpoint_every: int
+    sac: sac.SACConfig
+    reward: rm.RewardConfig
+    feedback: FeedbackConfig
+    reward_epochs: int
+
+    def to_json(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+
+
+def resolve(cfg: RunConfig) -> Resolved:
+    """Fill the presets in and check the combination; raises ``ValueError`` with what to change."""
+    task = canonical_name(cfg.task)
+    fam = family(task)
+    p = preset(fam, cfg.method, cfg.small)
+    pick = lambda v, k: p[k] if v is None else v
+    labeller = cfg.labeller
+    vlm_methods = ("varp", "rlvlmf", "vlm-score")
+    if cfg.method == "sac":
+        labeller = "none"
+    elif labeller == "auto":
+        labeller = "vlm" if cfg.method in vlm_methods and os.environ.get(cfg.api_key_env) else "scripted"
+    if labeller == "vlm" and cfg.method not in vlm_methods:
+        raise ValueError(f"--labeller vlm needs a VLM method (varp, rlvlmf, vlm-score), not {cfg.method!r}")
+    images = p["images"] if labeller == "vlm" else None
+    sac_cfg = sac.sac_preset(task if fam == "metaworld" else task.split("-")[0]) if fam != "custom" \
+        else sac.SACConfig.metaworld()
+    r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"))
+    if cfg.small:
+        sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
+        r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
+                                    agent_num_segments=8)
+    seg = p["segment"] if cfg.segment == "auto" else cfg.segment
+    seed_steps = pick(cfg.seed_steps, "seed_steps")
+    unsup = pick(cfg.unsup_steps, "unsup_steps") if p["unsup"] else 0
+    fb = FeedbackConfig(num_interact=pick(cfg.num_interact, "num_interact"),
+                        first_query_step=seed_steps + unsup,
+                        reward_batch=pick(cfg.reward_batch, "reward_batch"),
+                        max_feedback=pick(cfg.max_feedback, "max_feedback"),
+                        segment_kind=seg or "window",
+                        selection="uniform" if cfg.selection == "auto" else cfg.selection)
+    out = cfg.out or f"runs/{task}-{cfg.method}-s{cfg.seed}"
+    return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
+                    steps=pick(cfg.steps, "steps"), num_envs=pick(cfg.num_envs, "num_envs"),
+                    seed_steps=seed_steps, unsup_steps=unsup, images=images,
+                    labeller_kind=p["labeller_kind"], eval_every=pick(cfg.eval_every, "eval_every"),
+                    checkpoint_every=pick(cfg.checkpoint_every, "checkpoint_every"), sac=sac_cfg,
+                    reward=r_cfg, feedback=fb, reward_epochs=p["reward_epochs"])
+
+
+@jax.jit
+def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: jax.Array) -> jax.Array:
+    """PEBBLE's state-entropy reward of ``obs`` against a fixed sample of stored states."""
+    return knn_distance(obs, full_obs, k=5) / scale
+
+
+class Trainer:
+    """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
+
+    def __init__(self, r: Resolved):
+        self.r = r
+        self.out = Path(r.out)
+        self.pref_based = r.run.method != "sac"
+        self.pool = EnvPool(r.task, r.num_envs, seed=r.run.seed, render_final=r.images is not None,
+                            width=r.run.image_size, height=r.run.image_size)
+        d, a = self.pool.obs_dim, self.pool.act_dim
+        self.key = jax.random.PRNGKey(r.run.seed)
+        self.key, k1, k2 = jax.random.split(self.key, 3)
+        self.sac_state = sac.init(k1, d, a, r.sac)
+        self.reward_state = rm.init(k2, d, a, r.reward)
+        self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
+        self.store = EpisodeStore(max_size=100)
+        self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
+        self.schedule = FeedbackSchedule(r.feedback)
+        self.rng = np.random.default_rng(r.run.seed)
+        self.step = 0
+        self.episodes = 0
+        self.recent: list[dict[str, Any]] = []
+        self.labeller = make_labeller(r, self.out) if self.pref_based else None
+        self.ckpt = Checkpointer(self.out / "checkpoints")
+        self.log = MetricsLog(self.out, tensorboard=True)
+        self.last_reward_info: dict[str, float] = {}
+        self._eval_pool: EnvPool | None = None
+        self._eval_obs: np.ndarray | None = None
+        self.timers: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ state for checkpoints
+    def jax_state(self) -> dict[str, Any]:
+        return {"sac": self.sac_state, "reward": self.reward_state, "key": self.key}
+
+    def host_state(self) -> dict[str, Any]:
+        return {"step": self.step, "episodes": self.episodes, "replay": self.replay.state_dict(),
+                "store": self.store.state_dict(), "prefs": self.prefs.state_dict(),
+                "schedule": self.schedule.state_dict(), "rng": self.rng.bit_generator.state,
+                "recent": self.recent[-100:]}
+
+    def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
+        self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
+        self.step, self.episodes = int(host["step"]), int(host["episodes"])
+        self.replay.load_state_dict(host["replay"])
+        self.store.load_state_dict(host["store"])
+        self.prefs.load_state_dict(host["prefs"])
+        self.schedule.load_state_dict(host["schedule"])
+        self.rng.bit_generator.state = host["rng"]
+        self.recent = list(host["recent"])
+
+    def _timed(self, name: str, t0: float) -> None:
+        self.timers[name] = self.timers.get(name, 0.0) + time.perf_counter() - t0
+
+    def _split(self) -> jax.Array:
+        self.key, k = jax.random.split(self.key)
+        return k
+
+    # ------------------------------------------------------------------ phases
+    def _phase_reward(self) -> str:
+        if not self.pref_based:
+            return "true"
+        if self.step < self.r.seed_steps + self.r.unsup_steps and self.schedule.sessions == 0:
+            return "entropy"
+        return "learned"
+
+    def _relabel_entropy(self) -> None:
+        n = self.replay.size
+        idx = self.rng.choice(n, size=min(n, 10_000), replace=False)
+        full = jnp.asarray(self.replay.get(idx)["next_obs"])
+        sample = knn_distance(full[:2048], full, k=5)
+        scale = jnp.maximum(jnp.std(sample), 1e-8)
+        self.replay.relabel(Partial(_entropy_reward, full, scale))
+
+    def _images(self, extras: dict[str, Any]) -> np.ndarray | None:
+        if self.r.images is None or extras.get("frame") is None:
+            return None
+        if self.r.images == "final":
+            return extras["frame"]
+        from varp_jax.sketch import sketch_episode
+
+        return sketch_episode(extras["frame"], extras["track"], extras["camera"])
+
+    def feedback_session(self) -> None:
+        """Select, label, store, train the reward model, relabel the buffer (Algorithm 1, steps 2-4)."""
+        r = self.r
+        n = self.schedule.num_queries()
+        rule = self.schedule.rule()
+        prob_fn = None if rule == "uniform" else Partial(rm.pref_probs, self.reward_state.params)
+        pairs = select_queries(self.store, n, r.feedback, self.rng, prob_fn=prob_fn, rule=rule)
+        queries = pairs.query_pairs(r.task, self.store)
+        for q in queries:
+            q.image_a, q.image_b = self._images(q.meta["extras_a"]), self._images(q.meta["extras_b"])
+        labels = label_cached(self.labeller, queries, pairs, self.out)
+        ret_a, ret_b = pairs.a["true_rewards"].sum(1), pairs.b["true_rewards"].sum(1)
+        stored = self.prefs.add(pairs.a["obs"], pairs.a["act"], pairs.b["obs"], pairs.b["act"], labels,
+                                mask_a=pairs.a["mask"], mask_b=pairs.b["mask"], labeller=self.labeller.name,
+                                true_return_a=ret_a, true_return_b=ret_b)
+        self.schedule.record(self.step, n, stored)
+        policy = None
+        if r.lam > 0:
+            policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
+        if len(self.prefs) > 0:
+            self.reward_state, info = rm.train(self.reward_state, self.prefs.arrays(), policy, self._split(),
+                                               r.reward, epochs=r.reward_epochs)
+            if not np.isfinite(float(info["loss"])):
+                raise NonFiniteError(f"reward-model loss is {info['loss']} at step {self.step}")
+            self.last_reward_info = {k: float(v) for k, v in info.items()}
+        self.replay.relabel(Partial(rm.predict, self.reward_state.params))
+        if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
+            self._reset_critic()
+        self.last_reward_info.update(session_queries=float(n), session_labelled=float(stored),
+                                     label_accuracy=_decided_accuracy(labels, ret_a, ret_b))
+
+    def _reset_critic(self) -> None:
+        fresh = sac.init(self._split(), self.pool.obs_dim, self.pool.act_dim, self.r.sac)
+        self.sac_state = self.sac_state.replace(critic_params=fresh.critic_params,
+                                                target_critic_params=fresh.target_critic_params,
+                                                critic_opt=fresh.critic_opt)
+
+    def reward_metrics(self) -> dict[str, float]:
+        """Held-out reward-model accuracy (all stored episodes) and misalignment (recent episodes)."""
+        if not self.pref_based or len(self.store) < 4:
+            return {}
+        from varp_jax.metrics import misalignment
+
+        pred = Partial(rm.predict, self.reward_state.params)
+        out = {}
+        length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
+        for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
+            ia = self.rng.integers(lo, len(self.store), 64)
+            ib = self.rng.integers(lo, len(self.store), 64)
+            sa, sb = self.store._segments(ia, length, self.rng), self.store._segments(ib, length, self.rng)
+            mis = misalignment(pred, (sa["obs"], sa["act"], sa["mask"]), (sb["obs"], sb["act"], sb["mask"]),
+                               (sa["true_rewards"].sum(1), sb["true_rewards"].sum(1)))
+            out[name] = 1.0 - mis if name == "reward_acc_heldout" else mis
+        return out
+
+    def evaluate(self) -> dict[str, float]:
+        """``eval_episodes`` episodes with the deterministic policy in a separate pool."""
+        n = self.r.run.eval_episodes
+        if self._eval_pool is None:  # one pool for the whole run; seeds differ from training's
+            self._eval_pool = EnvPool(self.r.task, n, seed=10_000 + self.r.run.seed, keep_obs=False)
+        pool = self._eval_pool
+        obs = pool.reset() if self._eval_obs is None else self._eval_obs
+        done: dict[int, Any] = {}
+        while len(done) < n:  # pools auto-reset, so the next evaluation starts on fresh episodes
+            act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(), deterministic=True))
+            res = pool.step(act)
+            for i, rec in res.episodes:
+                done.setdefault(i, rec)
+            obs = res.obs
+        self._eval_obs = obs
+        recs = list(done.values())
+        out = {"eval_return": float(np.mean([e.true_return for e in recs]))}
+        if recs[0].success is not None:
+            out["eval_success"] = float(np.mean([e.success for e in recs]))
+        return out
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> dict[str, Any]:
+        r = self.r
+        if r.run.resume and self.ckpt.latest() is not None:
+            self.load(*self.ckpt.restore(self.jax_state()))
+            self.log.truncate_after(self.step)
+            print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
+        obs = self.pool.reset()
+        n = self.pool.num_envs
+        k_steps = max(1, int(r.run.update_every * n * r.run.utd))
+        pending = 0
+        t0, s0 = time.time(), self.step
+        bar = _progress(r.steps, self.step, r.run.progress)
+        next_log = (self.step // r.run.log_every + 1) * r.run.log_every
+        next_eval = (self.step // r.eval_every + 1) * r.eval_every
+        next_ckpt = (self.step // r.checkpoint_every + 1) * r.checkpoint_every
+        sac_info: dict[str, float] = {}
+        while self.step < r.steps:
+            tc = time.perf_counter()
+            if self.step < r.seed_steps:
+                act = self.rng.uniform(-1, 1, (n, self.pool.act_dim)).astype(np.float32)
+            else:
+                act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split()))
+            self._timed("act", tc)
+            tc = time.perf_counter()
+            res = self.pool.step(act)
+            self._timed("env", tc)
+            tc = time.perf_counter()
+            self.replay.add(obs, act, res.next_obs, res.reward, res.terminated, res.truncated)
+            for _, rec in res.episodes:
+                self._end_episode(rec)
+            self._timed("store", tc)
+            obs = res.obs
+            self.step += n
+            pending += n
+            if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
+                tc = time.perf_counter()
+                self.feedback_session()
+                self._timed("feedback", tc)
+            if self.step >= r.seed_steps and pending >= r.run.update_every * n:
+                tc = time.perf_counter()
+                if self._phase_reward() == "entropy":
+                    self._relabel_entropy()
+                data = self.replay.data(use_true_reward=not self.pref_based)
+                self.sac_state, m = sac.update_many(self.sac_state, data, self._split(), r.sac, k_steps)
+                sac_info = {k: float(v) for k, v in m._asdict().items()}
+                self._timed("sac", tc)
+                if not all(np.isfinite(v) for v in sac_info.values()):
+                    raise NonFiniteError(f"SAC loss is not finite at step {self.step}: {sac_info}")
+                pending = 0
+            bar.update(n)
+            if self.step >= next_log or self.step >= r.steps:
+                next_log += r.run.log_every
+                row = self._row(sac_info, (self.step - s0) / max(time.time() - t0, 1e-9))
+                self.log.write("metrics", row)
+                bar.set_postfix_str(_postfix(row))
+            if self.step >= next_eval or self.step >= r.steps:
+                next_eval += r.eval_every
+                tc = time.perf_counter()
+                self.log.write("eval", {"step": self.step, **self.evaluate()})
+                self._timed("eval", tc)
+            if self.step >= next_ckpt or self.step >= r.steps:
+                next_ckpt += r.checkpoint_every
+                tc = time.perf_counter()
+                self.ckpt.save(self.step, self.jax_state(), self.host_state())
+                self._timed("checkpoint", tc)
+        bar.close()
+        self.pool.close()
+        if self._eval_pool is not None:
+            self._eval_pool.close()
+        summary = {"steps": self.step, "wall_s": time.time() - t0, **self._row(sac_info, 0.0)}
+        self.log.close()
+        if self.labeller is not None and hasattr(self.labeller, "close"):
+            self.labeller.close()
+        return summary
+
+    def _end_episode(self, rec) -> None:
+        extras = {"track": rec.track}
+        if rec.frame is not None:
+            extras.update(frame=rec.frame, camera=rec.camera)
+        self.store.add(rec.extras["obs"][:-1], rec.extras["actions"], rec.rewards,
+                       bool(rec.success), extras)
+        learned = float(np.asarray(rm.predict(self.reward_state.params, jnp.asarray(rec.extras["obs"][:-1]),
+                                              jnp.asarray(rec.extras["actions"]))).sum())
+        self.recent.append({"return": rec.true_return, "success": rec.success, "learned_return": learned})
+        self.recent = self.recent[-20:]
+        self.episodes += 1
+
+    def _row(self, sac_info: dict[str, float], sps: float) -> dict[str, Any]:
+        rec = self.recent[-10:]
+        row: dict[str, Any] = {"step": self.step, "episodes": self.episodes, "steps_per_s": sps}
+        if rec:
+            row["episode_return"] = float(np.mean([e["return"] for e in rec]))
+            row["learned_return"] = float(np.mean([e["learned_return"] for e in rec]))
+            if rec[0]["success"] is not None:
+                row["success"] = float(np.mean([bool(e["success"]) for e in rec]))
+        if self.pref_based:
+            row.update(labels_used=len(self.prefs), queries=self.schedule.total_feedback,
+                       **self.last_reward_info, **self.reward_metrics())
+            stats = getattr(self.labeller, "stats", None)
+            if callable(stats):
+                st = stats()
+                row.update(vlm_cost_usd=float(st.get("cost_usd", 0.0)), vlm_requests=st.get("requests", 0))
+        row.update({f"sac_{k}": v for k, v in sac_info.items()})
+        row.update({f"time_{k}": v for k, v in self.timers.items()})
+        return row
+
+
+def _decided_accuracy(labels: np.ndarray, ret_a: np.ndarray, ret_b: np.ndarray) -> float:
+    from varp_jax.metrics import preference_accuracy
+
+    return preference_accuracy(labels, ret_a, ret_b)
+
+
+def _progress(total: int, start: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, disable=not enabled, unit="step", unit_scale=True,
+                dynamic_ncols=True, mininterval=2.0)
+
+
+def _postfix(row: dict[str, Any]) -> str:
+    parts = [f"ret {row['episode_return']:.1f}" if "episode_return" in row else "",
+             f"succ {row['success']:.2f}" if "success" in row else "",
+             f"labels {row['labels_used']}" if "labels_used" in row else "",
+             f"${row['vlm_cost_usd']:.2f}" if "vlm_cost_usd" in row else ""]
+    return " ".join(p for p in parts if p)
+
+
+def train(cfg: RunConfig) -> dict[str, Any]:
+    """Resolve ``cfg``, train, and return a summary (the library entry point)."""
+    return Trainer(resolve(cfg)).run()
