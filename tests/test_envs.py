@@ -97,15 +97,15 @@ def test_upside_down_camera_is_rotated_back():
 
     from varp_jax.camera import Camera
 
-    raw = Camera.from_mujoco(e.mj_model, e.mj_data, spec.to_mjv(e.mj_model), 64, 64)
+    raw = Camera.from_mujoco(e.mj_model, e.mj_data, spec.to_mjv(e.mj_model, e.mj_data), 64, 64)
     assert not raw.up_is_world_up(), "MetaWorld's corner camera is rolled 180 degrees"
     cam = e.camera(spec)
     assert cam.up_is_world_up()
     frame = e.render(spec)
     r = e._get_renderer(64, 64)
-    r.update_scene(e.mj_data, camera=spec.to_mjv(e.mj_model))
+    r.update_scene(e.mj_data, camera=spec.to_mjv(e.mj_model, e.mj_data))
     np.testing.assert_array_equal(frame, r.render()[::-1, ::-1])
-    assert isinstance(spec.to_mjv(e.mj_model), mujoco.MjvCamera)
+    assert isinstance(spec.to_mjv(e.mj_model, e.mj_data), mujoco.MjvCamera)
     e.close()
 
 

@@ -57,7 +57,7 @@ def _render(env, spec: CameraSpec, w: int, h: int, pts: np.ndarray, colors: np.n
             radius: np.ndarray) -> np.ndarray:
     """``env.render(spec, w, h)`` with flat-coloured spheres at ``pts [K, 3]`` added to the scene."""
     r = env._get_renderer(w, h)
-    r.update_scene(env.mj_data, camera=spec.to_mjv(env.mj_model))
+    r.update_scene(env.mj_data, camera=spec.to_mjv(env.mj_model, env.mj_data))
     scn = r.scene
     for p, c, rad in zip(pts, colors, radius, strict=True):
         g = scn.geoms[scn.ngeom]
@@ -123,7 +123,7 @@ def test_projection_matches_renderer(envs, task, which, size):
     flipped = uv.copy()
     flipped[:, 1] = size - 1 - flipped[:, 1]
     assert np.linalg.norm(flipped[ok] - cents[ok], axis=-1).max() > 10 * TOL_PX
-    raw = Camera.from_mujoco(env.mj_model, env.mj_data, spec.to_mjv(env.mj_model), size, size)
+    raw = Camera.from_mujoco(env.mj_model, env.mj_data, spec.to_mjv(env.mj_model, env.mj_data), size, size)
     if not raw.up_is_world_up():
         uv_raw = np.asarray(project(pts, raw)[0])
         assert np.linalg.norm(uv_raw[ok] - cents[ok], axis=-1).max() > 10 * TOL_PX

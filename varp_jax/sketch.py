@@ -141,7 +141,7 @@ def render_depth(source: Env | tuple[mujoco.MjModel, mujoco.MjData], camera_spec
     else:
         model, data = source.mj_model, source.mj_data
         renderer = renderer or source._get_renderer(width, height)
-    mjv = camera_spec.to_mjv(model)
+    mjv = camera_spec.to_mjv(model, data)
     renderer.enable_depth_rendering()
     try:
         renderer.update_scene(data, camera=mjv)

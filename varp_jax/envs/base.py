@@ -19,7 +19,9 @@ class CameraSpec:
 
     ``kind="fixed"``: the model camera ``name``. ``kind="free"``: a free camera looking at
     ``lookat`` from ``distance``, ``azimuth`` and ``elevation`` (degrees). ``kind="tracking"``:
-    like free, but the look-at point follows body ``body`` (its pose is known at every frame).
+    like free, but looking at body ``body``'s current position (plus ``lookat`` as an offset), so
+    its pose is known exactly at every frame. (MuJoCo's own tracking camera is smoothed over
+    successive updates, which a camera rebuilt per frame does not have; hence a free camera.)
     """
 
     kind: str = "free"
@@ -30,21 +32,22 @@ class CameraSpec:
     elevation: float = -30.0
     body: str = ""
 
-    def to_mjv(self, model: mujoco.MjModel) -> mujoco.MjvCamera:
+    def to_mjv(self, model: mujoco.MjModel, data: mujoco.MjData | None = None) -> mujoco.MjvCamera:
+        """The ``MjvCamera`` for this spec at the state in ``data`` (needed for ``tracking``)."""
         if self.kind == "fixed":
             return as_mjv_camera(model, self.name)
+        if self.kind not in ("free", "tracking"):
+            raise ValueError(f"camera kind must be fixed, free or tracking, got {self.kind!r}")
         c = mujoco.MjvCamera()
+        c.type = mujoco.mjtCamera.mjCAMERA_FREE
+        c.lookat[:] = self.lookat
         if self.kind == "tracking":
-            c.type = mujoco.mjtCamera.mjCAMERA_TRACKING
             bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.body)
             if bid < 0:
                 raise ValueError(f"unknown body {self.body!r} for a tracking camera")
-            c.trackbodyid = bid
-        elif self.kind == "free":
-            c.type = mujoco.mjtCamera.mjCAMERA_FREE
-        else:
-            raise ValueError(f"camera kind must be fixed, free or tracking, got {self.kind!r}")
-        c.lookat[:] = self.lookat
+            if data is None:
+                raise ValueError("a tracking camera needs the MjData of the frame")
+            c.lookat[:] = np.asarray(data.xpos[bid]) + np.asarray(self.lookat)
         c.distance, c.azimuth, c.elevation = self.distance, self.azimuth, self.elevation
         return c
 
@@ -128,7 +131,7 @@ class Env(abc.ABC):
 
     # --- rendering ------------------------------------------------------------------------
     def _flip(self, spec: CameraSpec) -> bool:
-        cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model), 8, 8)
+        cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model, self.mj_data), 8, 8)
         return not cam.up_is_world_up()
 
     def camera(self, spec: CameraSpec | None = None, width: int | None = None,
@@ -136,7 +139,7 @@ class Env(abc.ABC):
         """The :class:`Camera` of the frame :meth:`render` returns now with the same arguments."""
         spec = spec or self.camera_spec
         w, h = width or self.width, height or self.height
-        cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model), w, h)
+        cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model, self.mj_data), w, h)
         return cam.rotated_180() if not cam.up_is_world_up() else cam
 
     def render(self, spec: CameraSpec | None = None, width: int | None = None,
@@ -145,7 +148,7 @@ class Env(abc.ABC):
         spec = spec or self.camera_spec
         w, h = width or self.width, height or self.height
         r = self._get_renderer(w, h)
-        mjv = spec.to_mjv(self.mj_model)
+        mjv = spec.to_mjv(self.mj_model, self.mj_data)
         r.update_scene(self.mj_data, camera=mjv)
         frame = r.render().copy()
         if self._flip(spec):

@@ -18,8 +18,10 @@ import numpy as np
 from varp_jax.envs.base import CameraSpec, Env
 
 _DOMAIN_CAMERAS: dict[str, CameraSpec] = {
-    "walker": CameraSpec(kind="tracking", body="torso", distance=5.0, azimuth=90.0, elevation=-10.0),
-    "cheetah": CameraSpec(kind="tracking", body="torso", distance=5.0, azimuth=90.0, elevation=-10.0),
+    "walker": CameraSpec(kind="tracking", body="torso", lookat=(0.0, 0.0, -0.3), distance=6.0, azimuth=90.0,
+                         elevation=-10.0),
+    "cheetah": CameraSpec(kind="tracking", body="torso", lookat=(0.0, 0.0, -0.2), distance=6.0, azimuth=90.0,
+                          elevation=-10.0),
 }
 
 
