@@ -274,10 +274,14 @@ class Trainer:
     # ------------------------------------------------------------------ main loop
     def run(self) -> dict[str, Any]:
         r = self.r
-        if r.run.resume and self.ckpt.latest() is not None:
-            self.load(*self.ckpt.restore(self.jax_state()))
+        if r.run.resume:
+            if self.ckpt.latest() is not None:
+                self.load(*self.ckpt.restore(self.jax_state()))
+                print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
+            else:
+                print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
+            # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
             self.log.truncate_after(self.step)
-            print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
         obs = self.pool.reset()
         n = self.pool.num_envs
         k_steps = max(1, int(r.run.update_every * n * r.run.utd))
