@@ -161,7 +161,11 @@ def label_cached(labeller: Any, queries: list, pairs: Any, out: Path) -> np.ndar
 
     store = LabelStore(out / "labels.jsonl")
     keys = [_pair_key(pairs, i, labeller.name) for i in range(len(queries))]
-    todo = [i for i, k in enumerate(keys) if store.get(k) is None]
+    # one query per distinct missing pair (a batch can hold the same pair twice: ask once)
+    first: dict[str, int] = {}
+    for i, k in enumerate(keys):
+        first.setdefault(k, i)
+    todo = [i for k, i in first.items() if store.get(k) is None]
     if todo:
         fresh = np.asarray(labeller.label([queries[i] for i in todo]), np.float32)
         for i, y in zip(todo, fresh, strict=True):
