@@ -1,7 +1,8 @@
 """Train one run: ``python -m experiments.run --task soccer [--method varp] [--labeller scripted]``.
 
 Every field of :class:`varp_jax.config.RunConfig` is a flag (``--help`` lists them with their help
-texts). Bad input is refused with a clear message and exit code 2 before any work starts.
+texts). Bad input is refused before any work starts with a message starting ``error:`` and exit
+code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2).
 """
 
 from __future__ import annotations
