@@ -1,0 +1,315 @@
+"""End-to-end tests of the training pipeline (``experiments/run.py`` + ``varp_jax/train.py``).
+
+Runs are tiny (``--small``, DMC cheetah, 3000 steps, one evaluation episode) and run in this process
+where possible, with the same shapes, so JAX's compile cache is shared between the tests. With two
+environments a cheetah episode (1000 steps) ends at step 2000, where the first feedback session
+(``seed_steps + unsup_steps = 400`` has passed) finds two stored episodes to compare.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import tyro
+
+from experiments import run as run_cli
+from varp_jax.config import RunConfig
+from varp_jax.run_io import Checkpointer, NonFiniteError
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = 3000  # also sizes the replay buffer: keep it equal in every in-process run (shared compiles)
+METHODS = ("varp", "rlvlmf", "vlm-score", "pebble", "sac")
+PREF_METHODS = ("varp", "rlvlmf", "vlm-score", "pebble")
+
+
+def small_cfg(out: Path, method: str = "pebble", **kw: Any) -> RunConfig:
+    base: dict[str, Any] = dict(task="cheetah", method=method, labeller="scripted", small=True, steps=STEPS,
+                                out=str(out), eval_episodes=1, log_every=500, progress=False)
+    if method == "sac":
+        base["labeller"] = "auto"
+    base.update(kw)
+    return RunConfig(**base)
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _env_no_key() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "OPENAI_API_KEY"}
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+# ---------------------------------------------------------------------------------------------- smoke runs
+_RUNS: dict[str, tuple[Path, dict[str, Any]]] = {}
+
+
+@pytest.fixture(scope="module")
+def run_method(tmp_path_factory: pytest.TempPathFactory):
+    """``run_method(m)``: the directory and summary of one small run of method ``m`` (run once)."""
+
+    def get(method: str) -> tuple[Path, dict[str, Any]]:
+        if method not in _RUNS:
+            out = tmp_path_factory.mktemp(f"run-{method}")
+            summary = run_cli.main(small_cfg(out, method))
+            _RUNS[method] = (out, summary)
+        return _RUNS[method]
+
+    yield get
+    _RUNS.clear()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_smoke_run_writes_everything(run_method, method: str) -> None:
+    out, summary = run_method(method)
+    pref = method in PREF_METHODS
+
+    # config.json: every resolved field, and the presets the method implies
+    cfg = json.loads((out / "config.json").read_text())
+    import dataclasses
+
+    from varp_jax.train import Resolved
+
+    assert set(cfg) == {f.name for f in dataclasses.fields(Resolved)}
+    assert set(cfg["run"]) == {f.name for f in dataclasses.fields(RunConfig)}
+    assert cfg["task"] == "cheetah-run" and cfg["run"]["method"] == method and cfg["steps"] == STEPS
+    assert cfg["labeller"] == ("scripted" if pref else "none")
+    assert cfg["images"] is None  # scripted teacher: nothing is rendered (images only for a VLM labeller)
+    if method in ("pebble", "rlvlmf", "vlm-score", "sac"):
+        assert cfg["lam"] == 0.0 and cfg["reward"]["lam"] == 0.0
+    else:
+        assert cfg["lam"] > 0
+    if method in ("varp", "rlvlmf", "vlm-score"):
+        assert cfg["feedback"]["segment_kind"] == "episode"
+    if method == "pebble":
+        assert cfg["feedback"]["segment_kind"] == "window"
+
+    # metrics.jsonl: one row per log_every, strictly increasing steps, ending at --steps
+    rows = read_jsonl(out / "metrics.jsonl")
+    steps = [r["step"] for r in rows]
+    assert steps == sorted(set(steps)) and steps[-1] == STEPS and len(steps) == STEPS // 500
+    assert all(np.isfinite(r["sac_critic_loss"]) for r in rows if "sac_critic_loss" in r)
+    assert rows[-1]["episodes"] == 2 and np.isfinite(rows[-1]["episode_return"])
+
+    ev = read_jsonl(out / "eval.jsonl")
+    assert [r["step"] for r in ev] == [1000, 2000, 3000]
+    assert all(np.isfinite(r["eval_return"]) for r in ev)
+
+    assert any(p.name.startswith("events.out.tfevents") for p in (out / "tb").iterdir())
+
+    ck = out / "checkpoints"
+    latest = (ck / "LATEST").read_text().strip()
+    assert latest == f"step_{STEPS:09d}" and (ck / latest / "host.pkl").is_file()
+    assert (ck / latest / "jax").is_dir()
+    assert not list(ck.glob(".tmp_*"))  # no half-written checkpoint left behind
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == STEPS == summary["steps"]
+    if pref:
+        labels = read_jsonl(out / "labels.jsonl")
+        assert s["labels_used"] > 0 and s["queries"] >= s["labels_used"]
+        assert len(labels) > 0 and all(r["labeller"] == "scripted" for r in labels)
+        assert all(r["label"] in (0.0, 0.5, 1.0, -1.0) for r in labels)
+        assert len({r["key"] for r in labels}) == len(labels)
+        assert rows[-1]["labels_used"] == s["labels_used"]
+    else:
+        assert "labels_used" not in s and not (out / "labels.jsonl").exists()
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def test_resume_after_sigkill(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "experiments.run", "--task", "cheetah", "--method", "varp", "--labeller",
+            "scripted", "--small", "--steps", str(STEPS), "--out", str(out), "--eval-episodes", "1",
+            "--log-every", "500", "--checkpoint-every", "500", "--no-progress"]
+    log = open(tmp_path / "first.log", "w")
+    proc = subprocess.Popen(args, cwd=REPO, env=_env_no_key(), stdout=log, stderr=subprocess.STDOUT)
+    latest = out / "checkpoints" / "LATEST"
+    # the first feedback session is at step 2000, before that step's checkpoint: wait for it
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if latest.exists() and latest.read_text().strip() >= "step_000002000":
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the first run ended before it could be killed: " + \
+            (tmp_path / "first.log").read_text()[-2000:]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    assert proc.returncode == -signal.SIGKILL
+
+    ckpt_step = int((out / "checkpoints" / "LATEST").read_text().strip().removeprefix("step_"))
+    assert 2000 <= ckpt_step < STEPS
+    before = read_jsonl(out / "labels.jsonl")
+    assert len(before) > 0  # labels paid for before the kill
+    old_rows = read_jsonl(out / "metrics.jsonl")
+    assert old_rows and old_rows[-1]["step"] >= ckpt_step
+
+    # a second run without --resume is refused; with it, it continues from the checkpoint
+    with pytest.raises(SystemExit, match="--resume"):
+        run_cli.check(small_cfg(out, "varp", checkpoint_every=500))
+    from varp_jax import run_io, train
+
+    asked: list[int] = []
+    real_make = run_io.make_labeller
+
+    def counting_make(r: Any, o: Path) -> Any:
+        teacher = real_make(r, o)
+        real_label = teacher.label
+
+        def label(queries: list) -> Any:
+            asked.append(len(queries))
+            return real_label(queries)
+
+        teacher.label = label
+        return teacher
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(train, "make_labeller", counting_make)
+    try:
+        summary = run_cli.main(small_cfg(out, "varp", checkpoint_every=500, resume=True))
+    finally:
+        mp.undo()
+    assert summary["steps"] == STEPS
+
+    rows = read_jsonl(out / "metrics.jsonl")
+    steps = [r["step"] for r in rows]
+    assert len(steps) == len(set(steps)), f"duplicated metrics steps: {steps}"
+    assert steps == sorted(steps) and steps[-1] == STEPS
+    new_rows = [r for r in rows if r["time"] > max(x["time"] for x in old_rows if x["step"] <= ckpt_step)]
+    assert new_rows and new_rows[0]["step"] > ckpt_step
+    assert [r["step"] for r in rows if r["step"] <= ckpt_step] == list(range(500, ckpt_step + 1, 500))
+    ev_steps = [r["step"] for r in read_jsonl(out / "eval.jsonl")]
+    assert len(ev_steps) == len(set(ev_steps)) and ev_steps[-1] == STEPS
+
+    after = read_jsonl(out / "labels.jsonl")
+    keys = [r["key"] for r in after]
+    dup = [k for k, c in Counter(keys).items() if c > 1]
+    assert not dup, f"{len(dup)} labels were queried twice"
+    assert after[: len(before)] == before  # the records from before the kill are kept, unchanged
+    assert sum(asked) == len(after) - len(before)  # the teacher was asked only for new pairs
+    assert json.loads((out / "summary.json").read_text())["labels_used"] > 0
+
+
+def test_resume_without_checkpoint_starts_over_cleanly(tmp_path: Path) -> None:
+    """Killed before the first checkpoint: --resume starts at step 0 and drops the stale rows."""
+    out = tmp_path / "run"
+    cfg = small_cfg(out, "sac", steps=STEPS, resume=True)
+    r = run_cli.check(cfg)
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(r.to_json()))
+    stale = "".join(json.dumps({"time": 0, "step": s}) + "\n" for s in (500, 1000))
+    (out / "metrics.jsonl").write_text(stale)
+    run_cli.main(cfg)
+    steps = [x["step"] for x in read_jsonl(out / "metrics.jsonl")]
+    assert steps == list(range(500, STEPS + 1, 500))
+
+
+# ---------------------------------------------------------------------------------------------- NaN guard
+def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    from varp_jax import train
+
+    out = tmp_path / "run"
+    latest = out / "checkpoints" / "LATEST"
+    real = train.sac.update_many
+
+    def poisoned(state, data, key, cfg, num_steps=1):
+        state, m = real(state, data, key, cfg, num_steps)
+        if latest.exists():  # after the first checkpoint, the critic loss turns NaN
+            m = m._replace(critic_loss=m.critic_loss * np.nan)
+        return state, m
+
+    monkeypatch.setattr(train.sac, "update_many", poisoned)
+    r = train.resolve(small_cfg(out, "sac", checkpoint_every=1000))
+    trainer = train.Trainer(r)
+    with pytest.raises(NonFiniteError, match=r"SAC loss is not finite at step \d+.*critic_loss.*nan"):
+        trainer.run()
+    trainer.pool.close()
+    assert 1000 < trainer.step < STEPS
+
+    ck = Checkpointer(out / "checkpoints")
+    assert latest.read_text().strip() == "step_000001000"
+    assert ck.latest() == out / "checkpoints" / "step_000001000"
+    jax_state, host = ck.restore(trainer.jax_state())
+    assert host["step"] == 1000 and host["replay"] is not None
+    import jax
+
+    leaves = jax.tree.leaves(jax_state["sac"])
+    assert leaves and all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    assert not list((out / "checkpoints").glob(".tmp_*"))
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+def test_unknown_task_lists_known_tasks(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as e:
+        run_cli.check(small_cfg(tmp_path / "x", task="cheetha"))
+    msg = str(e.value.code)
+    assert msg.startswith("error: unknown task 'cheetha'")
+    for known in ("soccer", "drawer-open", "walker", "cheetah"):
+        assert known in msg
+    assert not (tmp_path / "x").exists()
+
+
+def test_unknown_method_rejected_by_tyro(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        tyro.cli(RunConfig, args=["--method", "ppo"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "ppo" in err and "pebble" in err
+
+
+def test_vlm_labeller_needs_vlm_method(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match=r"error: --labeller vlm needs a VLM method .*'pebble'"):
+        run_cli.check(small_cfg(tmp_path / "x", "pebble", labeller="vlm"))
+
+
+def test_vlm_labeller_needs_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("VARP_TEST_NO_SUCH_KEY", raising=False)
+    with pytest.raises(SystemExit) as e:
+        run_cli.check(small_cfg(tmp_path / "x", "varp", labeller="vlm", api_key_env="VARP_TEST_NO_SUCH_KEY"))
+    msg = str(e.value.code)
+    assert "VARP_TEST_NO_SUCH_KEY" in msg and "--labeller scripted" in msg
+    # auto falls back to the scripted teacher without a key (no error)
+    r = run_cli.check(small_cfg(tmp_path / "x", "varp", labeller="auto", api_key_env="VARP_TEST_NO_SUCH_KEY"))
+    assert r.labeller == "scripted"
+
+
+def test_out_dir_with_another_run_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "x"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"task": "cheetah-run", "run": {"method": "pebble"}}))
+    with pytest.raises(SystemExit, match="already holds a run; pass --resume"):
+        run_cli.check(small_cfg(out, "pebble"))
+    with pytest.raises(SystemExit, match="holds a run of cheetah-run/pebble, not cheetah-run/varp"):
+        run_cli.check(small_cfg(out, "varp", resume=True))
+    assert run_cli.check(small_cfg(out, "pebble", resume=True)).task == "cheetah-run"
+
+
+def test_cli_exit_codes_and_help() -> None:
+    env = _env_no_key()
+    bad = subprocess.run([sys.executable, "-m", "experiments.run", "--task", "nope", "--small"], cwd=REPO,
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "error: unknown task 'nope'" in bad.stderr
+    h = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert h.returncode == 0
+    for flag in ("--task", "--method", "--labeller", "--resume", "--checkpoint-every", "--small", "--lam"):
+        assert flag in h.stdout
+    text = " ".join(h.stdout.split())
+    assert "Weight of the agent term" in text and "Continue the run in --out" in text

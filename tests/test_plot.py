@@ -1,0 +1,109 @@
+"""``experiments/plot.py`` on hand-written run directories (no training)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from experiments import plot
+
+EXPECTED_SHAPE = (round(plot.FIGSIZE[1] * plot.DPI), round(plot.FIGSIZE[0] * plot.DPI))  # rows, cols
+
+
+def write_run(root: Path, name: str, *, method: str = "varp", lam: float = 0.01, seed: int = 0,
+              offset: float = 0.0, pref_acc: list[float] | None = None) -> Path:
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"task": "soccer", "family": "metaworld", "lam": lam,
+                                                "run": {"method": method, "seed": seed}}))
+    steps = [1000, 2000, 3000]
+    (d / "eval.jsonl").write_text("".join(
+        json.dumps({"time": 0.0, "step": s, "eval_return": 10.0 * i + offset,
+                    "eval_success": min(1.0, 0.3 * i + offset / 100)}) + "\n" for i, s in enumerate(steps)))
+    rows = [{"time": 0.0, "step": s, "episode_return": 5.0 * i + offset, "misalignment": 0.5 - 0.1 * i}
+            for i, s in enumerate(steps)]
+    torn = '{"step": 40'  # a torn last line (killed run) is skipped
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + torn)
+    if pref_acc is not None:
+        (d / "pref_accuracy.json").write_text(json.dumps({"edges": [0, 10, 50, 200], "accuracy": pref_acc,
+                                                          "count": [12, 30, 9]}))
+    return d
+
+
+@pytest.fixture
+def two_seeds(tmp_path: Path) -> list[Path]:
+    return [write_run(tmp_path / "runs", "soccer-varp-s0", seed=0, offset=0.0, pref_acc=[0.55, 0.8, 0.95]),
+            write_run(tmp_path / "runs", "soccer-varp-s1", seed=1, offset=4.0, pref_acc=[0.45, 0.7, 1.0])]
+
+
+def test_group_runs_puts_seeds_together(two_seeds: list[Path], tmp_path: Path) -> None:
+    other = write_run(tmp_path / "runs", "soccer-pebble-s0", method="pebble", lam=0.0)
+    runs = [plot.load_run(p) for p in [*two_seeds, other]]
+    groups = plot.group_runs(runs)
+    assert list(groups) == [("soccer", "pebble", 0.0), ("soccer", "varp", 0.01)]
+    assert [r.seed for r in groups[("soccer", "varp", 0.01)]] == [0, 1]
+    assert len(groups[("soccer", "pebble", 0.0)]) == 1
+    assert len(runs[0].metrics) == 3  # torn line dropped
+    # a folder of run directories expands to them
+    assert plot.find_runs([tmp_path / "runs"]) == sorted([*two_seeds, other])
+
+
+def test_aggregate_mean_and_band() -> None:
+    a = (np.array([0, 10, 20]), np.array([0.0, 1.0, 2.0]))
+    b = (np.array([0, 10, 20, 30]), np.array([2.0, 3.0, 4.0, 9.0]))
+    x, mean, lo, hi = plot.aggregate([a, b])
+    assert x.tolist() == [0, 10, 20]  # the common range only
+    assert mean.tolist() == [1.0, 2.0, 3.0] and lo.tolist() == [0.0, 1.0, 2.0] and hi.tolist() == [2, 3, 4]
+    _, mean_s, lo_s, hi_s = plot.aggregate([a, b], band="std")
+    np.testing.assert_allclose(hi_s - mean_s, [1.0, 1.0, 1.0])
+    np.testing.assert_allclose(mean_s - lo_s, [1.0, 1.0, 1.0])
+    assert plot.aggregate([(np.array([], np.int64), np.array([]))]) is None
+
+
+def test_plots_written(two_seeds: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "plots"
+    files = plot.main(plot.PlotArgs(runs=tuple(str(p) for p in two_seeds), out=str(out)))
+    names = sorted(f.name for f in files)
+    assert names == ["misalignment.png", "pref_accuracy.png", "return.png", "success.png"]
+    printed = capsys.readouterr().out.split()
+    assert sorted(Path(p).name for p in printed) == names
+    for f in files:
+        assert f.stat().st_size > 5000
+        img = mpimg.imread(f)
+        assert img.shape[:2] == EXPECTED_SHAPE
+        assert img[..., :3].std() > 0.01  # not a blank canvas
+
+
+def test_one_curve_per_group(two_seeds: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    groups = plot.group_runs([plot.load_run(p) for p in two_seeds])
+    captured: dict[str, object] = {}
+    real_save = plot._save
+
+    def keep(plt_mod: object, fig: object, path: Path) -> Path:
+        ax = fig.axes[0]  # type: ignore[attr-defined]
+        captured["lines"] = [(ln.get_label(), list(ln.get_ydata())) for ln in ax.get_lines()]
+        captured["bands"] = len(ax.collections)
+        return real_save(plt_mod, fig, path)
+
+    monkeypatch.setattr(plot, "_save", keep)
+    drawn = plot.plot_curves(groups, [("eval", "eval_return", "-")], "return", "t", tmp_path / "r.png")
+    assert drawn is not None and drawn.exists()
+    ((label, y),) = captured["lines"]  # type: ignore[misc]  # both seeds -> one mean curve with a band
+    assert "2 seeds" in label and "varp" in label
+    assert y == [2.0, 12.0, 22.0]  # mean of offsets 0 and 4
+    assert captured["bands"] == 1
+    # nothing to plot -> no file
+    assert plot.plot_curves(groups, [("eval", "no_such_column", "-")], "y", "t", tmp_path / "n.png") is None
+    assert not (tmp_path / "n.png").exists()
+
+
+def test_no_runs_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError):
+        plot.find_runs([tmp_path / "missing"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="no run directories"):
+        plot.make_plots([tmp_path / "empty"], tmp_path / "out")
