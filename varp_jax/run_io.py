@@ -118,6 +118,7 @@ class MetricsLog:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+            self._tb = None
 
 
 def _jsonable(x: Any) -> Any:

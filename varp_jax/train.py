@@ -273,6 +273,23 @@ class Trainer:
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> dict[str, Any]:
+        """Train to ``steps``; the environment pools, logs and labeller are closed however it ends
+        (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
+        try:
+            return self._run()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
+        self.pool.close()
+        if self._eval_pool is not None:
+            self._eval_pool.close()
+        self.log.close()
+        if self.labeller is not None and hasattr(self.labeller, "close"):
+            self.labeller.close()
+
+    def _run(self) -> dict[str, Any]:
         r = self.r
         if r.run.resume:
             if self.ckpt.latest() is not None:
@@ -342,14 +359,7 @@ class Trainer:
                 self.ckpt.save(self.step, self.jax_state(), self.host_state())
                 self._timed("checkpoint", tc)
         bar.close()
-        self.pool.close()
-        if self._eval_pool is not None:
-            self._eval_pool.close()
-        summary = {"steps": self.step, "wall_s": time.time() - t0, **self._row(sac_info, 0.0)}
-        self.log.close()
-        if self.labeller is not None and hasattr(self.labeller, "close"):
-            self.labeller.close()
-        return summary
+        return {"steps": self.step, "wall_s": time.time() - t0, **self._row(sac_info, 0.0)}
 
     def _end_episode(self, rec) -> None:
         extras = {"track": rec.track}
