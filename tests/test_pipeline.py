@@ -240,8 +240,9 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
     trainer = train.Trainer(r)
     with pytest.raises(NonFiniteError, match=r"SAC loss is not finite at step \d+.*critic_loss.*nan"):
         trainer.run()
-    trainer.pool.close()
     assert 1000 < trainer.step < STEPS
+    assert trainer.pool._closed and trainer._eval_pool is not None and trainer._eval_pool._closed
+    assert trainer.log._tb is None  # TensorBoard writer flushed and closed despite the error
 
     ck = Checkpointer(out / "checkpoints")
     assert latest.read_text().strip() == "step_000001000"
