@@ -15,7 +15,7 @@ EXPECTED_SHAPE = (round(plot.FIGSIZE[1] * plot.DPI), round(plot.FIGSIZE[0] * plo
 
 
 def write_run(root: Path, name: str, *, method: str = "varp", lam: float = 0.01, seed: int = 0,
-              offset: float = 0.0, pref_acc: list[float] | None = None) -> Path:
+              offset: float = 0.0, pref_acc: list[float | None] | None = None) -> Path:
     d = root / name
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"task": "soccer", "family": "metaworld", "lam": lam,
@@ -37,7 +37,7 @@ def write_run(root: Path, name: str, *, method: str = "varp", lam: float = 0.01,
 @pytest.fixture
 def two_seeds(tmp_path: Path) -> list[Path]:
     return [write_run(tmp_path / "runs", "soccer-varp-s0", seed=0, offset=0.0, pref_acc=[0.55, 0.8, 0.95]),
-            write_run(tmp_path / "runs", "soccer-varp-s1", seed=1, offset=4.0, pref_acc=[0.45, 0.7, 1.0])]
+            write_run(tmp_path / "runs", "soccer-varp-s1", seed=1, offset=4.0, pref_acc=[None, 0.7, 1.0])]
 
 
 def test_group_runs_puts_seeds_together(two_seeds: list[Path], tmp_path: Path) -> None:
