@@ -139,3 +139,12 @@ def test_feedback_schedule_budget_and_resume():
     r = FeedbackSchedule(cfg)
     r.load_state_dict(s.state_dict())
     assert not r.due(10_000) and r.num_queries() == 0
+
+
+def test_sample_pairs_never_pairs_an_episode_with_itself():
+    store = EpisodeStore(max_size=10)
+    for k in range(2):
+        store.add(np.full((5, 3), k, np.float32), np.zeros((5, 2), np.float32), np.full(5, k, np.float32))
+    pairs = store.sample_pairs(200, None, np.random.default_rng(0))
+    assert np.all(pairs.a["ep"] != pairs.b["ep"])
+    assert set(pairs.a["ep"]) == {0, 1}

@@ -179,7 +179,10 @@ class EpisodeStore:
     def sample_pairs(self, n: int, length: int | None, rng: np.random.Generator) -> SegmentPairs:
         """``n`` pairs of segments from episodes drawn uniformly with replacement (B-Pref
         ``get_queries``): ``length=50`` fixed windows (PEBBLE) or ``None`` whole episodes (VARP)."""
-        ia, ib = rng.integers(0, len(self), n), rng.integers(0, len(self), n)
+        ia = rng.integers(0, len(self), n)
+        ib = rng.integers(0, len(self), n)
+        if len(self) > 1:  # never pair an episode with itself (an identical pair only teaches noise)
+            ib = np.where(ib == ia, (ib + rng.integers(1, len(self), n)) % len(self), ib)
         return SegmentPairs(self._segments(ia, length, rng), self._segments(ib, length, rng))
 
     def policy_segments(self, n: int, length: int | None, recent_episodes: int,
