@@ -7,6 +7,7 @@ code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -42,31 +43,50 @@ def check(cfg: RunConfig):
     return r
 
 
-def main(cfg: RunConfig) -> dict:
-    r = check(cfg)
+def split_seeds(cfg: RunConfig) -> list[RunConfig]:
+    """``--seeds 0,1,2`` -> one config per seed (run dirs ``<out>/s<seed>`` or the default names)."""
+    if not cfg.seeds:
+        return [cfg]
+    try:
+        seeds = [int(x) for x in cfg.seeds.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"error: --seeds takes comma-separated integers, got {cfg.seeds!r}") from None
+    if len(set(seeds)) != len(seeds) or not seeds:
+        raise SystemExit(f"error: --seeds must list distinct seeds, got {cfg.seeds!r}")
+    return [dataclasses.replace(cfg, seed=s, seeds=None, out=f"{cfg.out}/s{s}" if cfg.out else None)
+            for s in seeds]
+
+
+def main(cfg: RunConfig) -> dict | list[dict]:
+    cfgs = split_seeds(cfg)
+    rs = [check(c) for c in cfgs]
+    r = rs[0]
     if r.labeller == "vlm":
         who = f"VLM {cfg.vlm_model} ({'images with sketches' if r.images == 'sketch' else 'final frames'})"
     elif r.labeller == "none":
         who = "none (SAC on the true reward)"
     else:
         who = f"scripted teacher '{r.labeller}' (ground-truth preferences, no API calls)"
-    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}, {r.steps:,} steps, seed {cfg.seed}")
+    seeds = ",".join(str(c.seed) for c in cfgs)
+    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}, {r.steps:,} steps, seed {seeds}")
     print(f"labeller: {who}")
     if r.labeller != "vlm" and cfg.method in ("varp", "rlvlmf", "vlm-score"):
         print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "
               f"[--vlm-model gpt-4o --vlm-base-url URL])")
-    print(f"run directory: {r.out}")
-    out = Path(r.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(r.to_json(), indent=2))
-    from varp_jax.train import Trainer
+    print("run directory: " + ", ".join(q.out for q in rs))
+    for q in rs:
+        out = Path(q.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(q.to_json(), indent=2))
+    from varp_jax.train import MultiSeedTrainer, Trainer
 
-    summary = Trainer(r).run()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    print(json.dumps({k: summary[k] for k in summary if k in (
-        "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
-    return summary
-
+    summaries = Trainer(r).run() if len(rs) == 1 else MultiSeedTrainer(rs).run()
+    summaries = summaries if isinstance(summaries, list) else [summaries]
+    for q, summary in zip(rs, summaries, strict=True):
+        (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        print(json.dumps({k: summary[k] for k in summary if k in (
+            "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
+    return summaries[0] if len(rs) == 1 else summaries
 
 if __name__ == "__main__":
     main(tyro.cli(RunConfig, description=__doc__))

@@ -34,6 +34,9 @@ class RunConfig:
     """Environment steps of the run. None: the task's preset (MetaWorld 1M, DMC 500k)."""
     seed: int = 0
     """Seed of the environments, networks and query sampling."""
+    seeds: str | None = None
+    """Several seeds in one process, e.g. "0,1,2,3,4": one pool with every seed's environments, the
+    learners stacked on a seed axis and updated with jax.vmap; one run directory per seed."""
     out: str | None = None
     """Run directory. None: runs/<task>-<method>-s<seed>."""
     resume: bool = False

@@ -9,6 +9,7 @@ pre-training runs between the seed steps and the first feedback session.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -116,13 +117,16 @@ def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: 
 class Trainer:
     """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
 
-    def __init__(self, r: Resolved):
+    def __init__(self, r: Resolved, pool: EnvPool | None = None):
+        """``pool``: a pool shared with other seeds (see :class:`MultiSeedTrainer`); ``None``
+        makes this run's own pool of ``num_envs`` environments."""
         self.r = r
         self.out = Path(r.out)
         self.pref_based = r.run.method != "sac"
-        self.pool = EnvPool(r.task, r.num_envs, seed=r.run.seed, render_final=r.images is not None,
-                            width=r.run.image_size, height=r.run.image_size)
+        self._own_pool = pool is None
+        self.pool = pool if pool is not None else _make_pool([r])
         d, a = self.pool.obs_dim, self.pool.act_dim
+        self.obs_dim, self.act_dim = d, a
         self.key = jax.random.PRNGKey(r.run.seed)
         self.key, k1, k2 = jax.random.split(self.key, 3)
         self.sac_state = sac.init(k1, d, a, r.sac)
@@ -227,7 +231,7 @@ class Trainer:
                                      label_accuracy=_decided_accuracy(labels, ret_a, ret_b))
 
     def _reset_critic(self) -> None:
-        fresh = sac.init(self._split(), self.pool.obs_dim, self.pool.act_dim, self.r.sac)
+        fresh = sac.init(self._split(), self.obs_dim, self.act_dim, self.r.sac)
         self.sac_state = self.sac_state.replace(critic_params=fresh.critic_params,
                                                 target_critic_params=fresh.target_critic_params,
                                                 critic_opt=fresh.critic_opt)
@@ -254,7 +258,8 @@ class Trainer:
         """``eval_episodes`` episodes with the deterministic policy in a separate pool."""
         n = self.r.run.eval_episodes
         if self._eval_pool is None:  # one pool for the whole run; seeds differ from training's
-            self._eval_pool = EnvPool(self.r.task, n, seed=10_000 + self.r.run.seed, keep_obs=False)
+            self._eval_pool = EnvPool(self.r.task, n, seed=self.r.run.seed * 10_000 + 5_000, keep_obs=False,
+                                      num_workers=min(n, 4))
         pool = self._eval_pool
         obs = pool.reset() if self._eval_obs is None else self._eval_obs
         done: dict[int, Any] = {}
@@ -276,90 +281,52 @@ class Trainer:
         """Train to ``steps``; the environment pools, logs and labeller are closed however it ends
         (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
         try:
-            return self._run()
+            return run_learners([self], self.pool)[0]
         finally:
             self.close()
 
     def close(self) -> None:
         """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
-        self.pool.close()
+        if self._own_pool:
+            self.pool.close()
         if self._eval_pool is not None:
             self._eval_pool.close()
         self.log.close()
         if self.labeller is not None and hasattr(self.labeller, "close"):
             self.labeller.close()
 
-    def _run(self) -> dict[str, Any]:
-        r = self.r
-        if r.run.resume:
-            if self.ckpt.latest() is not None:
-                self.load(*self.ckpt.restore(self.jax_state()))
-                print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
-            else:
-                print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
-            # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
-            self.log.truncate_after(self.step)
-        obs = self.pool.reset()
-        n = self.pool.num_envs
-        k_steps = max(1, int(r.run.update_every * n * r.run.utd))
-        pending = 0
-        t0, s0 = time.time(), self.step
-        bar = _progress(r.steps, self.step, r.run.progress)
-        next_log = (self.step // r.run.log_every + 1) * r.run.log_every
-        next_eval = (self.step // r.eval_every + 1) * r.eval_every
-        next_ckpt = (self.step // r.checkpoint_every + 1) * r.checkpoint_every
-        sac_info: dict[str, float] = {}
-        while self.step < r.steps:
+    def maybe_resume(self) -> None:
+        if not self.r.run.resume:
+            return
+        if self.ckpt.latest() is not None:
+            self.load(*self.ckpt.restore(self.jax_state()))
+            print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
+        else:
+            print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
+        # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
+        self.log.truncate_after(self.step)
+
+    def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar) -> None:
+        """Feedback, logging, evaluation and checkpointing due at the current step."""
+        r, n = self.r, self.r.num_envs
+        if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
             tc = time.perf_counter()
-            if self.step < r.seed_steps:
-                act = self.rng.uniform(-1, 1, (n, self.pool.act_dim)).astype(np.float32)
-            else:
-                act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split()))
-            self._timed("act", tc)
-            tc = time.perf_counter()
-            res = self.pool.step(act)
-            self._timed("env", tc)
-            tc = time.perf_counter()
-            self.replay.add(obs, act, res.next_obs, res.reward, res.terminated, res.truncated)
-            for _, rec in res.episodes:
-                self._end_episode(rec)
-            self._timed("store", tc)
-            obs = res.obs
-            self.step += n
-            pending += n
-            if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
-                tc = time.perf_counter()
-                self.feedback_session()
-                self._timed("feedback", tc)
-            if self.step >= r.seed_steps and pending >= r.run.update_every * n:
-                tc = time.perf_counter()
-                if self._phase_reward() == "entropy":
-                    self._relabel_entropy()
-                data = self.replay.data(use_true_reward=not self.pref_based)
-                self.sac_state, m = sac.update_many(self.sac_state, data, self._split(), r.sac, k_steps)
-                sac_info = {k: float(v) for k, v in m._asdict().items()}
-                self._timed("sac", tc)
-                if not all(np.isfinite(v) for v in sac_info.values()):
-                    raise NonFiniteError(f"SAC loss is not finite at step {self.step}: {sac_info}")
-                pending = 0
-            bar.update(n)
-            if self.step >= next_log or self.step >= r.steps:
-                next_log += r.run.log_every
-                row = self._row(sac_info, (self.step - s0) / max(time.time() - t0, 1e-9))
-                self.log.write("metrics", row)
+            self.feedback_session()
+            self._timed("feedback", tc)
+        last = self.step >= r.steps
+        if self.step // r.run.log_every != (self.step - n) // r.run.log_every or last:
+            row = self._row(sac_info, (self.step - s0) / max(time.time() - t0, 1e-9))
+            self.log.write("metrics", row)
+            if bar is not None:
                 bar.set_postfix_str(_postfix(row))
-            if self.step >= next_eval or self.step >= r.steps:
-                next_eval += r.eval_every
-                tc = time.perf_counter()
-                self.log.write("eval", {"step": self.step, **self.evaluate()})
-                self._timed("eval", tc)
-            if self.step >= next_ckpt or self.step >= r.steps:
-                next_ckpt += r.checkpoint_every
-                tc = time.perf_counter()
-                self.ckpt.save(self.step, self.jax_state(), self.host_state())
-                self._timed("checkpoint", tc)
-        bar.close()
-        return {"steps": self.step, "wall_s": time.time() - t0, **self._row(sac_info, 0.0)}
+        if self.step // r.eval_every != (self.step - n) // r.eval_every or last:
+            tc = time.perf_counter()
+            self.log.write("eval", {"step": self.step, **self.evaluate()})
+            self._timed("eval", tc)
+        if self.step // r.checkpoint_every != (self.step - n) // r.checkpoint_every or last:
+            tc = time.perf_counter()
+            self.ckpt.save(self.step, self.jax_state(), self.host_state())
+            self._timed("checkpoint", tc)
 
     def _end_episode(self, rec) -> None:
         extras = {"track": rec.track}
@@ -391,6 +358,149 @@ class Trainer:
         row.update({f"sac_{k}": v for k, v in sac_info.items()})
         row.update({f"time_{k}": v for k, v in self.timers.items()})
         return row
+
+
+def env_seeds(r: Resolved) -> list[int]:
+    """Training env ``i`` of run seed ``s`` is reset with ``s * 10_000 + i`` (evaluation envs with
+    ``s * 10_000 + 5_000 + i``), so runs of different seeds never share environment seeds."""
+    return [r.run.seed * 10_000 + i for i in range(r.num_envs)]
+
+
+def _make_pool(rs: list[Resolved]) -> EnvPool:
+    r = rs[0]
+    return EnvPool(r.task, r.num_envs * len(rs), seed=[x for q in rs for x in env_seeds(q)],
+                   render_final=r.images is not None, width=r.run.image_size, height=r.run.image_size)
+
+
+def _stack(trees: list[Any]) -> Any:
+    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
+def _unstack(tree: Any, n: int) -> list[Any]:
+    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(n)]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_steps"), donate_argnums=(0,))
+def _update_many_seeds(states: sac.SACState, data: sac.ReplayData, keys: jax.Array, cfg: sac.SACConfig,
+                       num_steps: int) -> tuple[sac.SACState, sac.SACMetrics]:
+    """``sac.update_many`` vmapped over a leading seed axis of states, replay data and keys."""
+    return jax.vmap(lambda st, d, k: sac.update_many_fn(st, d, k, cfg, num_steps))(states, data, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("deterministic",))
+def _act_seeds(states: sac.SACState, obs: jax.Array, keys: jax.Array, deterministic: bool = False):
+    return jax.vmap(lambda st, o, k: sac.act(st, o, k, deterministic))(states, obs, keys)
+
+
+def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
+    """Actions ``[S, N, A]`` for observations ``[S, N, d]``: random during the seed steps, else
+    the policy (one vmapped call for several seeds)."""
+    r = learners[0].r
+    if learners[0].step < r.seed_steps:
+        return np.stack([L.rng.uniform(-1, 1, (r.num_envs, L.act_dim)).astype(np.float32) for L in learners])
+    if len(learners) == 1:
+        L = learners[0]
+        return np.asarray(sac.act(L.sac_state, jnp.asarray(obs[0]), L._split()))[None]
+    states = _stack([L.sac_state for L in learners])
+    keys = jnp.stack([L._split() for L in learners])
+    return np.asarray(_act_seeds(states, jnp.asarray(obs), keys))
+
+
+def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]:
+    """One fused SAC call of ``k_steps`` updates for every seed (vmapped when several)."""
+    for L in learners:
+        if L._phase_reward() == "entropy":
+            L._relabel_entropy()
+    datas = [L.replay.data(use_true_reward=not L.pref_based) for L in learners]
+    cfg = learners[0].r.sac
+    if len(learners) == 1:
+        L = learners[0]
+        L.sac_state, m = sac.update_many(L.sac_state, datas[0], L._split(), cfg, k_steps)
+        metrics = [m]
+    else:
+        keys = jnp.stack([L._split() for L in learners])
+        states, m = _update_many_seeds(_stack([L.sac_state for L in learners]), _stack(datas), keys, cfg,
+                                       k_steps)
+        for L, st in zip(learners, _unstack(states, len(learners)), strict=True):
+            L.sac_state = st
+        metrics = _unstack(m, len(learners))
+    out = []
+    for L, mi in zip(learners, metrics, strict=True):
+        info = {k: float(v) for k, v in mi._asdict().items()}
+        if not all(np.isfinite(v) for v in info.values()):
+            raise NonFiniteError(f"SAC loss is not finite at step {L.step} ({L.out}): {info}")
+        out.append(info)
+    return out
+
+
+def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]:
+    """Algorithm 1 for one or several seeds sharing ``pool`` (seed ``s`` owns envs
+    ``[s * N, (s + 1) * N)``); every seed's SAC state is updated in one vmapped device call."""
+    r = learners[0].r
+    S, n = len(learners), r.num_envs
+    for L in learners:
+        L.maybe_resume()
+    if len({L.step for L in learners}) != 1:
+        raise RuntimeError(f"seeds resumed at different steps {[L.step for L in learners]}; resume them "
+                           f"one by one")
+    obs = pool.reset().reshape(S, n, -1)
+    k_steps = max(1, int(r.run.update_every * n * r.run.utd))
+    pending = 0
+    t0, s0 = time.time(), learners[0].step
+    bar = _progress(r.steps, s0, r.run.progress)
+    infos: list[dict[str, float]] = [{} for _ in learners]
+    lead = learners[0]
+    while lead.step < r.steps:
+        tc = time.perf_counter()
+        act = _act_all(learners, obs)
+        lead._timed("act", tc)
+        tc = time.perf_counter()
+        res = pool.step(act.reshape(S * n, -1))
+        lead._timed("env", tc)
+        tc = time.perf_counter()
+        for s, L in enumerate(learners):
+            sl = slice(s * n, (s + 1) * n)
+            L.replay.add(obs[s], act[s], res.next_obs[sl], res.reward[sl], res.terminated[sl],
+                         res.truncated[sl])
+        for i, rec in res.episodes:
+            learners[i // n]._end_episode(rec)
+        lead._timed("store", tc)
+        obs = res.obs.reshape(S, n, -1)
+        pending += n
+        for L in learners:
+            L.step += n
+        if lead.step >= r.seed_steps and pending >= r.run.update_every * n:
+            tc = time.perf_counter()
+            infos = _update_all(learners, k_steps)
+            lead._timed("sac", tc)
+            pending = 0
+        bar.update(n)
+        for L, info in zip(learners, infos, strict=True):
+            if L is not lead:
+                L.timers = lead.timers
+            L.after_step(info, t0, s0, bar if L is lead else None)
+    bar.close()
+    wall = time.time() - t0
+    return [{"steps": L.step, "wall_s": wall, **L._row(info, 0.0)} for L, info in zip(learners, infos,
+                                                                                      strict=True)]
+
+
+class MultiSeedTrainer:
+    """Several seeds of one configuration in one process: one pool with every seed's environments,
+    the SAC states stacked on a seed axis and updated with ``jax.vmap``; one run directory per seed."""
+
+    def __init__(self, rs: list[Resolved]):
+        self.rs = rs
+        self.pool = _make_pool(rs)
+        self.learners = [Trainer(r, pool=self.pool) for r in rs]
+
+    def run(self) -> list[dict[str, Any]]:
+        try:
+            return run_learners(self.learners, self.pool)
+        finally:
+            for L in self.learners:
+                L.close()
+            self.pool.close()
 
 
 def _decided_accuracy(labels: np.ndarray, ret_a: np.ndarray, ret_b: np.ndarray) -> float:

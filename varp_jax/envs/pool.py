@@ -3,8 +3,9 @@
 ``EnvPool(task, num_envs, seed)`` runs the envs in ``num_workers`` processes (default: one
 per env; ``backend="process"``, the default for ``num_envs > 1``), each stepping a contiguous
 block of envs, or all in this process (``backend="sync"``). Env ``i`` is reset
-with seed ``seed + i`` first and then keeps its own RNG, so a pool gives exactly what ``num_envs``
-sequential environments with those seeds give (tested). When an episode ends the env is reset
+with seed ``seed + i`` (or ``seed[i]`` for a list) first and then keeps its own RNG, so a pool
+gives exactly what ``num_envs`` sequential environments with those seeds give (tested). When an
+episode ends the env is reset
 automatically and the finished episode is returned as an :class:`EpisodeRecord` (its track-point
 path, true rewards, success, observations and actions, and -- with ``render_final=True`` -- its
 final frame and that frame's camera).
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -119,11 +121,13 @@ def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, kee
 class EnvPool:
     """``num_envs`` copies of ``task`` stepping together; see the module docstring."""
 
-    def __init__(self, task: str, num_envs: int, seed: int, *, render_final: bool = False,
+    def __init__(self, task: str, num_envs: int, seed: int | Sequence[int], *, render_final: bool = False,
                  keep_obs: bool = True, backend: str | None = None, num_workers: int | None = None,
                  **env_kwargs: Any):
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
+        if not isinstance(seed, int) and len(seed) != num_envs:
+            raise ValueError(f"got {len(seed)} seeds for {num_envs} envs")
         self.task, self.num_envs, self.seed = task, num_envs, seed
         self.backend = backend or ("sync" if num_envs == 1 else "process")
         if self.backend not in ("sync", "process"):
@@ -170,9 +174,15 @@ class EnvPool:
             k += n
         return [x for i in range(len(self._conns)) for x in self._recv(i)]
 
+    def env_seeds(self) -> list[int]:
+        """The reset seed of each env: ``seed + i``, or ``seed[i]`` when a list was given."""
+        if isinstance(self.seed, int):
+            return [self.seed + i for i in range(self.num_envs)]
+        return [int(x) for x in self.seed]
+
     def reset(self) -> np.ndarray:
-        """Reset env ``i`` with seed ``seed + i``; returns ``[N, obs_dim]``."""
-        return np.stack(self._call("reset", [self.seed + i for i in range(self.num_envs)]))
+        """Reset env ``i`` with its seed (:meth:`env_seeds`); returns ``[N, obs_dim]``."""
+        return np.stack(self._call("reset", self.env_seeds()))
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env with ``actions[N, act_dim]`` (in ``[-1, 1]``)."""

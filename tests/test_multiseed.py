@@ -1,0 +1,61 @@
+"""Several seeds in one process: vmapped learners equal separate ones; ``--seeds`` writes a run per seed."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from varp_jax import sac
+from varp_jax.config import RunConfig
+from varp_jax.train import _stack, _unstack, _update_many_seeds
+
+
+def _data(key, n=256, d=5, a=2):
+    k = jax.random.split(key, 4)
+    act = jax.random.uniform(k[1], (n, a), minval=-1)
+    return sac.ReplayData(obs=jax.random.normal(k[0], (n, d)), act=act,
+                          reward=jax.random.normal(k[2], (n,)), next_obs=jax.random.normal(k[3], (n, d)),
+                          terminated=jnp.zeros((n,)), size=jnp.asarray(n, jnp.int32))
+
+
+def test_vmapped_update_equals_per_seed_updates():
+    cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    states = [sac.init(keys[i], 5, 2, cfg) for i in range(2)]
+    datas = [_data(keys[2 + i]) for i in range(2)]
+    upd_keys = [keys[4], keys[5]]
+    singles = []
+    for st, dt, k in zip(states, datas, upd_keys, strict=True):
+        st2, m = sac.update_many(jax.tree.map(jnp.copy, st), dt, k, cfg, 7)
+        singles.append((st2, m))
+    stacked, ms = _update_many_seeds(_stack(states), _stack(datas), jnp.stack(upd_keys), cfg, 7)
+    for (st2, m), sv, mv in zip(singles, _unstack(stacked, 2), _unstack(ms, 2), strict=True):
+        for x, y in zip(jax.tree.leaves(st2), jax.tree.leaves(sv), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(float(m.critic_loss), float(mv.critic_loss), rtol=2e-4)
+    # the two seeds really are different learners
+    a, b = _unstack(stacked, 2)
+    assert not np.allclose(np.asarray(jax.tree.leaves(a.actor_params)[0]),
+                           np.asarray(jax.tree.leaves(b.actor_params)[0]))
+
+
+def test_seeds_flag_writes_one_run_per_seed(tmp_path):
+    from experiments.run import main
+
+    out = tmp_path / "ms"
+    cfg = RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="3,4", out=str(out),
+                    progress=False, eval_episodes=1, checkpoint_every=2000, eval_every=2000)
+    summaries = main(cfg)
+    assert len(summaries) == 2
+    for s in (3, 4):
+        run = out / f"s{s}"
+        conf = json.loads((run / "config.json").read_text())
+        assert conf["run"]["seed"] == s and conf["run"]["seeds"] is None
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert rows[-1]["step"] == 2000
+        assert (run / "checkpoints" / "LATEST").exists() and (run / "labels.jsonl").exists()
+    r3, r4 = (json.loads((out / f"s{s}" / "summary.json").read_text()) for s in (3, 4))
+    assert r3["episode_return"] != r4["episode_return"], "two seeds gave identical episodes"
