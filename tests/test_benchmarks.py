@@ -1,0 +1,60 @@
+"""Every benchmark script runs (``benchmarks.all --tiny``) and writes its JSON. No time is asserted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.all import BENCHES
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+    out = tmp_path_factory.mktemp("bench")
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.all", "--tiny", "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=1200)
+    return proc, out
+
+
+def test_all_exits_zero(tiny_run):
+    proc, out = tiny_run
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert "benchmarks (tiny size)" in proc.stdout
+    summary = json.loads((out / "all.json").read_text())
+    assert {r["benchmark"] for r in summary["results"]} == {b.name for b in BENCHES}
+    assert all(r["status"] == "ok" for r in summary["results"])
+
+
+@pytest.mark.parametrize("bench", BENCHES, ids=lambda b: b.name)
+def test_json_written(tiny_run, bench):
+    _, out = tiny_run
+    path = out / f"{bench.json_name(full=False)}.json"
+    assert path.exists(), f"{path} missing"
+    doc = json.loads(path.read_text())
+    assert doc["benchmark"] == bench.json_name(full=False)
+    assert doc["rows"] and all(isinstance(r, dict) for r in doc["rows"])
+    hw = doc["hardware"]
+    for key in ("cpu", "cpu_count", "jax_backend", "jax", "python"):
+        assert key in hw
+
+
+def test_nothing_left_behind(tiny_run):
+    _, out = tiny_run
+    assert not (out / ".scratch").exists()
+
+
+def test_failure_is_reported(tmp_path):
+    """A crashing script makes ``benchmarks.all`` exit non-zero (the script is made to fail via argv)."""
+    code = ("import sys, benchmarks.all as a; "
+            "a.BENCHES = (a.Bench('pool', tiny=('--tasks', 'no-such-task'), takes_out=True),); "
+            f"sys.argv = ['all', '--tiny', '--out', {str(tmp_path)!r}]; sys.exit(a.main())")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "FAILED" in proc.stdout
