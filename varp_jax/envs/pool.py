@@ -17,6 +17,7 @@ measured faster than shared memory needs to be at these sizes (see the README's 
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from varp_jax.envs.base import EpisodeRecord
-from varp_jax.envs.registry import make_env
+from varp_jax.envs.registry import canonical_name, make_env, register, registered
 
 
 @dataclass
@@ -99,8 +100,10 @@ class _EpisodeRunner:
 
 
 def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, keep_obs: bool,
-            count: int) -> None:
+            count: int, constructor: Any = None) -> None:
     try:
+        if constructor is not None:  # a task registered at run time in the parent (spawn: fresh registry)
+            register(task, constructor, overwrite=True)
         runners = [_EpisodeRunner(task, env_kwargs, render_final, keep_obs) for _ in range(count)]
         e = runners[0].env
         conn.send(("ok", (e.obs_dim, e.act_dim, e.max_episode_steps, e.has_success)))
@@ -116,6 +119,25 @@ def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, kee
         return
     except Exception:  # noqa: BLE001 - sent to the parent, which raises it with the traceback
         conn.send(("error", traceback.format_exc()))
+
+
+def _sendable_constructor(task: str) -> Any:
+    """The registered constructor of a custom ``task`` for the spawned workers (``None`` for
+    built-in tasks); raises a ``ValueError`` saying what to do when it cannot be pickled."""
+    try:
+        constructor = registered(canonical_name(task))
+    except ValueError:
+        return None  # unknown task: the worker raises the registry's message
+    if constructor is None or isinstance(constructor, str):
+        return constructor
+    try:
+        pickle.dumps(constructor)
+    except Exception as e:  # noqa: BLE001 - pickling errors have several types
+        raise ValueError(
+            f"task {task!r} is registered with {constructor!r}, which cannot be sent to the env worker "
+            f"processes (they start with 'spawn'): {e}. Register a class or function defined at the top "
+            f"level of a module or script, or a 'module:attr' string, or use backend='sync'.") from e
+    return constructor
 
 
 class EnvPool:
@@ -139,6 +161,7 @@ class EnvPool:
             e = self._runners[0].env
             info = (e.obs_dim, e.act_dim, e.max_episode_steps, e.has_success)
         else:
+            constructor = _sendable_constructor(task)
             ctx = mp.get_context("spawn")
             workers = min(num_workers or num_envs, num_envs)
             # contiguous blocks of envs per worker: env i lives in worker i // ceil(N / workers)
@@ -148,7 +171,7 @@ class EnvPool:
             for count in self._counts:
                 parent, child = ctx.Pipe()
                 p = ctx.Process(target=_worker, args=(child, task, env_kwargs, render_final, keep_obs,
-                                                      count), daemon=True)
+                                                      count, constructor), daemon=True)
                 p.start()
                 child.close()
                 self._conns.append(parent)
@@ -160,7 +183,12 @@ class EnvPool:
         try:
             status, payload = self._conns[i].recv()
         except EOFError as e:
-            raise RuntimeError(f"env worker {i} of {self.task!r} died") from e
+            hint = ""
+            if registered(self.task) is not None:
+                hint = (" (a task registered at run time must be importable in a spawned process: define its "
+                        "constructor at the top level of a module or script file, or register a "
+                        "'module:attr' string)")
+            raise RuntimeError(f"env worker {i} of {self.task!r} died{hint}") from e
         if status == "error":
             raise RuntimeError(f"env worker {i} of {self.task!r} failed:\n{payload}")
         return payload

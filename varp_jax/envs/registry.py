@@ -8,6 +8,7 @@ walker-walk), ``cheetah`` (DMC cheetah-run). Also accepted: any MetaWorld v3 sin
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
@@ -21,18 +22,51 @@ ALIASES: dict[str, str] = {
     "cheetah": "cheetah-run",
 }
 PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
-_CUSTOM: dict[str, Callable[..., Env]] = {}
+_CUSTOM: dict[str, Callable[..., Env] | str] = {}
 
 
 class UnknownTaskError(ValueError):
     """Raised for a task name that no registry knows; the message lists the known ones."""
 
 
-def register(name: str, constructor: Callable[..., Env], *, overwrite: bool = False) -> None:
-    """Register ``constructor(**kwargs) -> Env`` under ``name`` (e.g. a user's own MuJoCo task)."""
+def register(name: str, constructor: Callable[..., Env] | str, *, overwrite: bool = False) -> None:
+    """Register ``constructor(**kwargs) -> Env`` under ``name`` (e.g. a user's own MuJoCo task).
+
+    ``constructor`` is a callable (usually an :class:`~varp_jax.envs.base.Env` subclass) or a
+    ``"package.module:attr"`` string naming one (imported when the task is first made).
+    :func:`make_env` passes it the keyword arguments it was given (``width``, ``height``,
+    ``camera``, ``shadows``, ...).
+
+    An :class:`~varp_jax.envs.pool.EnvPool` starts its workers with ``spawn``, so they do not see
+    this process's registry: the pool sends each worker the constructor itself, which must
+    therefore be picklable -- a class or function defined at the top level of an importable module
+    or of the script being run (not a lambda, not a class defined inside a function). A
+    ``"module:attr"`` string always works.
+    """
+    if isinstance(constructor, str):
+        if constructor.count(":") != 1 or not all(constructor.split(":")):
+            raise ValueError(f"a constructor string must look like 'package.module:attr', "
+                             f"got {constructor!r}")
+    elif not callable(constructor):
+        raise TypeError(f"constructor must be callable or a 'module:attr' string, got {constructor!r}")
     if name in _CUSTOM and not overwrite:
         raise ValueError(f"task {name!r} is already registered (pass overwrite=True)")
     _CUSTOM[name] = constructor
+
+
+def registered(name: str) -> Callable[..., Env] | str | None:
+    """What ``name`` was registered with (a callable or a ``"module:attr"`` string), else ``None``."""
+    return _CUSTOM.get(name)
+
+
+def _load(constructor: Callable[..., Env] | str) -> Callable[..., Env]:
+    if not isinstance(constructor, str):
+        return constructor
+    module, attr = constructor.split(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def canonical_name(name: str) -> str:
@@ -75,7 +109,7 @@ def make_env(name: str, **kwargs: Any) -> Env:
     """
     full = canonical_name(name)
     if full in _CUSTOM:
-        return _CUSTOM[full](**kwargs)
+        return _load(_CUSTOM[full])(**kwargs)
     if full.endswith("-v3"):
         from varp_jax.envs.metaworld_env import MetaWorldEnv
 
