@@ -7,6 +7,7 @@ of the preferred segment (0 = a, 1 = b, 0.5 = equal) and the BCE target for ``si
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -47,6 +48,13 @@ class RewardConfig:
     """Policy segments per minibatch (per member) for L_agent."""
     predict_chunk: int = 65536
     """Rows per chunk in ``predict``/``member_predict`` (bounds activation memory)."""
+    net: Callable[[], nn.Module] | None = None
+    """A custom member network: a zero-argument factory (a ``flax.linen.Module`` class, or a
+    function / ``functools.partial`` returning a module) whose module maps ``[..., d + a]`` to
+    ``[..., 1]``. ``None``: the B-Pref MLP of :func:`make_net` (``hidden``). Keep rewards bounded
+    (e.g. a ``tanh`` output) when ``lam > 0``: the agent term pushes them up. Functions that only
+    get parameters (``predict``, ``pref_probs``, ``varp_loss``, ...) take the same factory as
+    their ``net`` argument."""
 
 
 class PrefBatch(NamedTuple):
@@ -90,25 +98,31 @@ def _net_from_params(params: dict) -> MLP:
     return make_net(tuple(params["params"][n]["kernel"].shape[-1] for n in layers[:-1]))
 
 
-def step_rewards(params: dict, obs: jax.Array, act: jax.Array) -> jax.Array:
-    """One member: ``[..., d]``, ``[..., a]`` -> ``[...]`` rewards in ``[-1, 1]``."""
-    return _net_from_params(params).apply(params, concat(obs, act))[..., 0]
+def _module(params: dict, net: Callable[[], nn.Module] | None) -> nn.Module:
+    return _net_from_params(params) if net is None else net()
+
+
+def step_rewards(params: dict, obs: jax.Array, act: jax.Array,
+                 net: Callable[[], nn.Module] | None = None) -> jax.Array:
+    """One member: ``[..., d]``, ``[..., a]`` -> ``[...]`` rewards (in ``[-1, 1]`` for the default
+    net). ``net``: the custom network factory of :attr:`RewardConfig.net` (``None``: the MLP)."""
+    return _module(params, net).apply(params, concat(obs, act))[..., 0]
 
 
 def segment_returns(params: dict, obs: jax.Array, act: jax.Array, mask: jax.Array | None = None,
-                    normalise: bool = False) -> jax.Array:
+                    normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """One member: ``[N,T,d]``, ``[N,T,a]``, ``[N,T]`` -> ``[N]`` masked sum (or mean) of rewards."""
-    r = step_rewards(params, obs, act)
+    r = step_rewards(params, obs, act, net)
     mask = jnp.ones(r.shape, r.dtype) if mask is None else mask.astype(r.dtype)
     ret = jnp.sum(r * mask, axis=-1)
     return ret / jnp.maximum(jnp.sum(mask, axis=-1), 1.0) if normalise else ret
 
 
 def loss_terms(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
-               normalise: bool = False) -> tuple[jax.Array, dict]:
+               normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> tuple[jax.Array, dict]:
     """``varp_loss`` plus its parts ``{"bt", "agent", "logits"}`` (for metrics)."""
-    logits = (segment_returns(params, prefs.obs_b, prefs.act_b, prefs.mask_b, normalise)
-              - segment_returns(params, prefs.obs_a, prefs.act_a, prefs.mask_a, normalise))
+    logits = (segment_returns(params, prefs.obs_b, prefs.act_b, prefs.mask_b, normalise, net)
+              - segment_returns(params, prefs.obs_a, prefs.act_a, prefs.mask_a, normalise, net))
     ce = optax.losses.sigmoid_binary_cross_entropy(logits=logits, labels=prefs.label)
     w = prefs.weight.astype(ce.dtype)
     bt = jnp.sum(ce * w) / jnp.maximum(jnp.sum(w), 1.0)
@@ -116,13 +130,13 @@ def loss_terms(params: dict, prefs: PrefBatch, policy_segments: Segments | None,
         agent = jnp.zeros_like(bt)
     else:
         ret = segment_returns(params, policy_segments.obs, policy_segments.act, policy_segments.mask,
-                              normalise)
+                              normalise, net)
         agent = jnp.mean(-ret)
     return bt + lam * agent, {"bt": bt, "agent": agent, "logits": logits}
 
 
 def varp_loss(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
-              normalise: bool = False) -> jax.Array:
+              normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """L_VARP = L_VLM + L_agent for ONE member (paper eq:varp_loss), a differentiable scalar.
 
     * L_VLM (eq:vlm_loss): Bradley-Terry cross-entropy on the summed segment rewards,
@@ -137,9 +151,10 @@ def varp_loss(params: dict, prefs: PrefBatch, policy_segments: Segments | None, 
       for both terms. ``lam = 0`` gives exactly the PEBBLE/B-Pref loss.
 
     Args: ``params`` one member's params; ``prefs`` a :class:`PrefBatch` ``[B, T, ...]``;
-    ``policy_segments`` :class:`Segments` ``[M, T', ...]`` or ``None`` (no agent term).
+    ``policy_segments`` :class:`Segments` ``[M, T', ...]`` or ``None`` (no agent term); ``net`` the
+    custom network factory the params belong to (:attr:`RewardConfig.net`; ``None``: the MLP).
     """
-    return loss_terms(params, prefs, policy_segments, lam, normalise)[0]
+    return loss_terms(params, prefs, policy_segments, lam, normalise, net)[0]
 
 
 def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
@@ -148,8 +163,9 @@ def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
 
 
 def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> RewardState:
-    """Initialise ``cfg.ensemble_size`` members from independent keys; params stacked on axis 0."""
-    net = make_net(cfg.hidden)
+    """Initialise ``cfg.ensemble_size`` members from independent keys; params stacked on axis 0.
+    The members are ``cfg.net()`` when a custom network is given, else ``make_net(cfg.hidden)``."""
+    net = make_net(cfg.hidden) if cfg.net is None else cfg.net()
     dummy = jnp.zeros((1, obs_dim + act_dim), jnp.float32)
     params = jax.vmap(net.init, in_axes=(0, None))(jax.random.split(key, cfg.ensemble_size), dummy)
     return RewardState(params=params, opt_state=_optimizer(cfg).init(params), step=jnp.zeros((), jnp.int32))
@@ -158,7 +174,7 @@ def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> Rewar
 def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig
           ) -> tuple[RewardState, dict]:
     """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``."""
-    grad_fn = jax.value_and_grad(loss_terms, has_aux=True)
+    grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net), has_aux=True)
     in_axes = (0, 0, None if pol_e is None else 0, None, None)
     (loss, aux), grads = jax.vmap(grad_fn, in_axes=in_axes)(
         state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)
@@ -257,11 +273,12 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Se
     return _train(state, prefs, jnp.asarray(n), policy_segments, key, cfg, jnp.asarray(epochs))
 
 
-@partial(jax.jit, static_argnames=("chunk",))
-def member_predict(params: dict, obs: jax.Array, act: jax.Array, chunk: int = 65536) -> jax.Array:
+@partial(jax.jit, static_argnames=("chunk", "net"))
+def member_predict(params: dict, obs: jax.Array, act: jax.Array, chunk: int = 65536,
+                   net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """Per-member rewards: stacked params, ``[N,d]``, ``[N,a]`` -> ``[E, N]`` (chunked over N)."""
     n = obs.shape[0]
-    f = jax.vmap(step_rewards, in_axes=(0, None, None))
+    f = jax.vmap(partial(step_rewards, net=net), in_axes=(0, None, None))
     if n <= chunk:
         return f(params, obs, act)
     k = -(-n // chunk)
@@ -270,27 +287,29 @@ def member_predict(params: dict, obs: jax.Array, act: jax.Array, chunk: int = 65
     return jnp.moveaxis(r, 1, 0).reshape(r.shape[1], k * chunk)[:, :n]
 
 
-@jax.jit
-def predict(params: dict, obs: jax.Array, act: jax.Array) -> jax.Array:
-    """Ensemble-mean reward for relabelling: ``[N,d]``, ``[N,a]`` -> ``[N]``."""
-    return jnp.mean(member_predict(params, obs, act), axis=0)
+@partial(jax.jit, static_argnames=("net",))
+def predict(params: dict, obs: jax.Array, act: jax.Array, net: Callable[[], nn.Module] | None = None
+            ) -> jax.Array:
+    """Ensemble-mean reward for relabelling: ``[N,d]``, ``[N,a]`` -> ``[N]`` (``net``: see
+    :attr:`RewardConfig.net`)."""
+    return jnp.mean(member_predict(params, obs, act, net=net), axis=0)
 
 
-@jax.jit
+@partial(jax.jit, static_argnames=("net",))
 def pref_probs(params: dict, obs_a: jax.Array, act_a: jax.Array, mask_a: jax.Array, obs_b: jax.Array,
-               act_b: jax.Array, mask_b: jax.Array) -> jax.Array:
+               act_b: jax.Array, mask_b: jax.Array, net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """Per-member ``P(b > a) = sigmoid(R_b - R_a)``: segments ``[N,T,...]`` -> ``[E, N]``."""
     def ret(o, a, m):
         n, t = m.shape
-        r = member_predict(params, o.reshape(n * t, -1), a.reshape(n * t, -1)).reshape(-1, n, t)
+        r = member_predict(params, o.reshape(n * t, -1), a.reshape(n * t, -1), net=net).reshape(-1, n, t)
         return jnp.sum(r * m[None], axis=-1)
     return jax.nn.sigmoid(ret(obs_b, act_b, mask_b) - ret(obs_a, act_a, mask_a))
 
 
-def accuracy(params: dict, prefs: PrefBatch) -> dict:
+def accuracy(params: dict, prefs: PrefBatch, net: Callable[[], nn.Module] | None = None) -> dict:
     """Accuracy on hard-labelled pairs (label 0/1): ``{"ensemble": mean-prob, "members": [E]}``."""
     p = np.asarray(pref_probs(params, prefs.obs_a, prefs.act_a, prefs.mask_a, prefs.obs_b, prefs.act_b,
-                              prefs.mask_b))
+                              prefs.mask_b, net=net))
     y = np.asarray(prefs.label)
     hard = y != 0.5
     members = ((p > 0.5) == (y > 0.5))[:, hard].mean(axis=1)
