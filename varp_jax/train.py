@@ -117,9 +117,18 @@ def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: 
 class Trainer:
     """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
 
-    def __init__(self, r: Resolved, pool: EnvPool | None = None):
+    def __init__(self, r: Resolved, pool: EnvPool | None = None, labeller: Any = None):
         """``pool``: a pool shared with other seeds (see :class:`MultiSeedTrainer`); ``None``
-        makes this run's own pool of ``num_envs`` environments."""
+        makes this run's own pool of ``num_envs`` environments.
+
+        ``labeller``: your own :class:`~varp_jax.labelling.base.Labeller` (any object with ``name``,
+        ``needs_images`` and ``label(pairs) -> labels``) instead of the one ``r.labeller`` names;
+        it needs a preference-based method. Its ``needs_images`` (``"sketch"``, ``"final"`` or
+        ``None``) decides what the pool renders for it. Labellers with ``needs_images=None`` have
+        their answers stored in ``labels.jsonl`` (keyed by ``name`` and the pair) and re-used on resume.
+        """
+        if labeller is not None:
+            r = with_labeller(r, labeller)
         self.r = r
         self.out = Path(r.out)
         self.pref_based = r.run.method != "sac"
@@ -139,7 +148,12 @@ class Trainer:
         self.step = 0
         self.episodes = 0
         self.recent: list[dict[str, Any]] = []
-        self.labeller = make_labeller(r, self.out) if self.pref_based else None
+        self.labeller = labeller if labeller is not None else (make_labeller(r, self.out) if self.pref_based
+                                                               else None)
+        # the reward model's functions of params, bound to a custom network when one is configured
+        net = r.reward.net
+        self._predict = rm.predict if net is None else functools.partial(rm.predict, net=net)
+        self._pref_probs = rm.pref_probs if net is None else functools.partial(rm.pref_probs, net=net)
         self.ckpt = Checkpointer(self.out / "checkpoints")
         self.log = MetricsLog(self.out, tensorboard=True)
         self.last_reward_info: dict[str, float] = {}
@@ -204,7 +218,7 @@ class Trainer:
         r = self.r
         n = self.schedule.num_queries()
         rule = self.schedule.rule()
-        prob_fn = None if rule == "uniform" else Partial(rm.pref_probs, self.reward_state.params)
+        prob_fn = None if rule == "uniform" else Partial(self._pref_probs, self.reward_state.params)
         pairs = select_queries(self.store, n, r.feedback, self.rng, prob_fn=prob_fn, rule=rule)
         queries = pairs.query_pairs(r.task, self.store)
         for q in queries:
@@ -224,7 +238,7 @@ class Trainer:
             if not np.isfinite(float(info["loss"])):
                 raise NonFiniteError(f"reward-model loss is {info['loss']} at step {self.step}")
             self.last_reward_info = {k: float(v) for k, v in info.items()}
-        self.replay.relabel(Partial(rm.predict, self.reward_state.params))
+        self.replay.relabel(Partial(self._predict, self.reward_state.params))
         if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
             self._reset_critic()
         self.last_reward_info.update(session_queries=float(n), session_labelled=float(stored),
@@ -242,7 +256,7 @@ class Trainer:
             return {}
         from varp_jax.metrics import misalignment
 
-        pred = Partial(rm.predict, self.reward_state.params)
+        pred = Partial(self._predict, self.reward_state.params)
         out = {}
         length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
         for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
@@ -334,8 +348,8 @@ class Trainer:
             extras.update(frame=rec.frame, camera=rec.camera)
         self.store.add(rec.extras["obs"][:-1], rec.extras["actions"], rec.rewards,
                        bool(rec.success), extras)
-        learned = float(np.asarray(rm.predict(self.reward_state.params, jnp.asarray(rec.extras["obs"][:-1]),
-                                              jnp.asarray(rec.extras["actions"]))).sum())
+        obs, act = jnp.asarray(rec.extras["obs"][:-1]), jnp.asarray(rec.extras["actions"])
+        learned = float(np.asarray(self._predict(self.reward_state.params, obs, act)).sum())
         self.recent.append({"return": rec.true_return, "success": rec.success, "learned_return": learned})
         self.recent = self.recent[-20:]
         self.episodes += 1
@@ -524,6 +538,35 @@ def _postfix(row: dict[str, Any]) -> str:
     return " ".join(p for p in parts if p)
 
 
-def train(cfg: RunConfig) -> dict[str, Any]:
-    """Resolve ``cfg``, train, and return a summary (the library entry point)."""
-    return Trainer(resolve(cfg)).run()
+def with_labeller(r: Resolved, labeller: Any) -> Resolved:
+    """``r`` set up for a user's ``labeller`` object: its ``name`` and ``needs_images`` replace the
+    resolved labeller name and image mode. Raises ``ValueError`` when it cannot be used."""
+    from varp_jax.labelling.base import Labeller
+
+    if not isinstance(labeller, Labeller):
+        raise ValueError(f"a labeller needs `name`, `needs_images` and `label(pairs)`; got {labeller!r}")
+    if r.run.method == "sac":
+        raise ValueError("method 'sac' learns from the true reward and asks no labeller; pick a "
+                         "preference-based method (varp, rlvlmf, vlm-score, pebble)")
+    if labeller.needs_images not in (None, "sketch", "final"):
+        raise ValueError(f"labeller.needs_images must be None, 'sketch' or 'final', got "
+                         f"{labeller.needs_images!r}")
+    return dataclasses.replace(r, labeller=str(labeller.name), images=labeller.needs_images)
+
+
+def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> dict[str, Any]:
+    """Resolve ``cfg``, train, and return a summary (the library entry point).
+
+    Extension points (both default to what ``cfg`` asks for):
+
+    * ``labeller``: your own :class:`~varp_jax.labelling.base.Labeller` object (see
+      :class:`Trainer`), e.g. a VLM labeller built with
+      :func:`~varp_jax.labelling.vlm.make_vlm_labeller` and a custom goal text.
+    * ``reward_net``: a zero-argument factory of a ``flax.linen.Module`` mapping
+      ``[..., obs_dim + act_dim] -> [..., 1]``, used for every reward-model member instead of the
+      MLP (:attr:`~varp_jax.reward_model.RewardConfig.net`).
+    """
+    r = resolve(cfg)
+    if reward_net is not None:
+        r = dataclasses.replace(r, reward=dataclasses.replace(r.reward, net=reward_net))
+    return Trainer(r, labeller=labeller).run()
