@@ -112,7 +112,7 @@ def step_rewards(params: dict, obs: jax.Array, act: jax.Array,
 def segment_returns(params: dict, obs: jax.Array, act: jax.Array, mask: jax.Array | None = None,
                     normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """One member: ``[N,T,d]``, ``[N,T,a]``, ``[N,T]`` -> ``[N]`` masked sum (or mean) of rewards."""
-    r = step_rewards(params, obs, act, net)
+    r = step_rewards(params, obs, act) if net is None else step_rewards(params, obs, act, net=net)
     mask = jnp.ones(r.shape, r.dtype) if mask is None else mask.astype(r.dtype)
     ret = jnp.sum(r * mask, axis=-1)
     return ret / jnp.maximum(jnp.sum(mask, axis=-1), 1.0) if normalise else ret
