@@ -14,11 +14,18 @@ first use of an environment name picks a headless GL backend). Everything not li
 * Labellers: :class:`Labeller`, :class:`QueryPair`, :func:`make_teacher`, :func:`make_vlm_labeller`,
   :class:`VLMConfig`.
 * Training: :class:`RunConfig`, :func:`train`.
+
+Extension points (no edits to the package needed; ``docs/readme/library.md`` has examples): your
+own task with :func:`register` (an :class:`Env` subclass); your own labeller object and reward
+network with ``train(cfg, labeller=..., reward_net=...)`` (:attr:`RewardConfig.net`); your own
+goal text with ``make_vlm_labeller(..., goal=...)`` or ``goal_file=...``.
 """
 
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import Any
 
 __version__ = "0.1.0"
@@ -75,3 +82,16 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """Keeps exported names when a submodule of the same name is imported: ``import
+    varp_jax.train`` would otherwise rebind ``varp_jax.train`` (the function) to the module."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _EXPORTS and isinstance(value, types.ModuleType) and value.__name__ == f"varp_jax.{name}":
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
