@@ -68,6 +68,19 @@ class Resolved:
         return json.loads(json.dumps(dataclasses.asdict(self), default=str))
 
 
+def _sac_config(task: str, fam: str) -> sac.SACConfig:
+    """SAC preset: MetaWorld's for MetaWorld and custom tasks; the domain's for dm_control, and for a
+    domain without its own preset (e.g. ``hopper-hop``) B-Pref's DMC settings with walker's lr."""
+    if fam == "custom":
+        return sac.SACConfig.metaworld()
+    if fam == "metaworld":
+        return sac.sac_preset(task)
+    try:
+        return sac.sac_preset(task.split("-")[0])
+    except ValueError:
+        return sac.SACConfig.dmc("walker")
+
+
 def resolve(cfg: RunConfig) -> Resolved:
     """Fill the presets in and check the combination; raises ``ValueError`` with what to change."""
     task = canonical_name(cfg.task)
@@ -83,8 +96,7 @@ def resolve(cfg: RunConfig) -> Resolved:
     if labeller == "vlm" and cfg.method not in vlm_methods:
         raise ValueError(f"--labeller vlm needs a VLM method (varp, rlvlmf, vlm-score), not {cfg.method!r}")
     images = p["images"] if labeller == "vlm" else None
-    sac_cfg = sac.sac_preset(task if fam == "metaworld" else task.split("-")[0]) if fam != "custom" \
-        else sac.SACConfig.metaworld()
+    sac_cfg = _sac_config(task, fam)
     r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"))
     if cfg.small:
         sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
@@ -406,6 +418,17 @@ def _act_seeds(states: sac.SACState, obs: jax.Array, keys: jax.Array, determinis
     return jax.vmap(lambda st, o, k: sac.act(st, o, k, deterministic))(states, obs, keys)
 
 
+def seed_sharding(num_seeds: int) -> jax.sharding.NamedSharding | None:
+    """Sharding of a leading seed axis over the local devices: a 1-D mesh ``("seed",)`` of the
+    largest number of devices that divides ``num_seeds``; ``None`` with one device."""
+    devices = jax.local_devices()
+    d = max(k for k in range(1, min(len(devices), num_seeds) + 1) if num_seeds % k == 0)
+    if d < 2:
+        return None
+    mesh = jax.sharding.Mesh(np.asarray(devices[:d]), ("seed",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+
+
 def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
     """Actions ``[S, N, A]`` for observations ``[S, N, d]``: random during the seed steps, else
     the policy (one vmapped call for several seeds)."""
@@ -433,8 +456,11 @@ def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]
         metrics = [m]
     else:
         keys = jnp.stack([L._split() for L in learners])
-        states, m = _update_many_seeds(_stack([L.sac_state for L in learners]), _stack(datas), keys, cfg,
-                                       k_steps)
+        args = (_stack([L.sac_state for L in learners]), _stack(datas), keys)
+        sharding = seed_sharding(len(learners))
+        if sharding is not None:  # seeds spread over the local devices (a mesh with a "seed" axis)
+            args = jax.device_put(args, sharding)
+        states, m = _update_many_seeds(*args, cfg, k_steps)
         for L, st in zip(learners, _unstack(states, len(learners)), strict=True):
             L.sac_state = st
         metrics = _unstack(m, len(learners))
