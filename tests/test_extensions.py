@@ -120,6 +120,11 @@ def test_any_dmc_or_metaworld_task_works_by_name() -> None:
         assert family("hopper-hop") == "dmc"
     finally:
         env.close()
+    from varp_jax.train import resolve
+
+    # a domain without its own SAC preset trains with B-Pref's DMC settings
+    r = resolve(varp_jax.RunConfig(task="hopper-hop", method="pebble"))
+    assert r.family == "dmc" and r.sac.hidden == (1024, 1024) and r.steps == 500_000
 
 
 def test_custom_env_makes_renders_and_projects_its_track_point() -> None:
