@@ -59,3 +59,39 @@ def test_seeds_flag_writes_one_run_per_seed(tmp_path):
         assert (run / "checkpoints" / "LATEST").exists() and (run / "labels.jsonl").exists()
     r3, r4 = (json.loads((out / f"s{s}" / "summary.json").read_text()) for s in (3, 4))
     assert r3["episode_return"] != r4["episode_return"], "two seeds gave identical episodes"
+
+
+_SHARDED = r'''
+import os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+import jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, os.getcwd())
+from tests.test_multiseed import _data
+from varp_jax import sac
+from varp_jax.train import _stack, _unstack, _update_many_seeds, seed_sharding
+assert jax.device_count() == 4
+cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
+keys = jax.random.split(jax.random.PRNGKey(1), 12)
+states = _stack([sac.init(keys[i], 5, 2, cfg) for i in range(4)])
+data = _stack([_data(keys[4 + i]) for i in range(4)])
+ukeys = jnp.stack(list(keys[8:12]))
+ref, _ = _update_many_seeds(jax.tree.map(jnp.copy, states), data, ukeys, cfg, 5)
+sh = seed_sharding(4)
+assert sh is not None and sh.mesh.shape["seed"] == 4
+out, _ = _update_many_seeds(*jax.device_put((states, data, ukeys), sh), cfg, 5)
+leaf = jax.tree.leaves(out.actor_params)[0]
+assert len(leaf.sharding.device_set) == 4, leaf.sharding
+for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(out)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+assert seed_sharding(3).mesh.shape["seed"] == 3 and seed_sharding(2).mesh.shape["seed"] == 2
+print("OK sharded", len(leaf.sharding.device_set))
+'''
+
+
+def test_seed_axis_sharded_over_four_host_devices():
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "OK sharded 4" in res.stdout
