@@ -24,8 +24,6 @@ goal text with ``make_vlm_labeller(..., goal=...)`` or ``goal_file=...``.
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import Any
 
 __version__ = "0.1.0"
@@ -83,15 +81,3 @@ def __getattr__(name: str) -> Any:
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
-
-class _Package(types.ModuleType):
-    """Keeps exported names when a submodule of the same name is imported: ``import
-    varp_jax.train`` would otherwise rebind ``varp_jax.train`` (the function) to the module."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _EXPORTS and isinstance(value, types.ModuleType) and value.__name__ == f"varp_jax.{name}":
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
