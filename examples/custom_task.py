@@ -11,7 +11,7 @@ it: the pool sends them the registered class. Without an API key the labeller is
 oracle; with a VLM, build the labeller with your own goal text and pass it to ``train``::
 
     lab = varp_jax.make_vlm_labeller("preference", "sketch", "point-mass", goal="Move the red ball ...")
-    varp_jax.train(cfg, labeller=lab)
+    varp_jax.run_training(cfg, labeller=lab)
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                              steps=1000 if a.tiny else a.steps, small=a.tiny, progress=not a.tiny,
                              eval_episodes=1 if a.tiny else 10, log_every=500 if a.tiny else 5000,
                              num_interact=400 if a.tiny else None)
-    summary = varp_jax.train(cfg)
+    summary = varp_jax.run_training(cfg)
     Path(a.out, "summary.json").write_text(json.dumps(summary, default=float, indent=1))
     print(f"{a.method} on point-mass: {summary['steps']} steps, {summary.get('labels_used', 0)} labels, "
           f"recent return {summary.get('episode_return', float('nan')):.2f} -> {a.out}")

@@ -26,7 +26,7 @@ LOG=$(mktemp)
 trap 'rm -f "$LOG"' EXIT
 # shellcheck disable=SC2086
 # The public names are exported lazily: resolve them all first, so pdoc finds each in the package
-# (not the submodule varp_jax.train for the function varp_jax.train), then run pdoc's own CLI.
+# (the function exports, not same-named submodules), then run pdoc's own CLI.
 RUN_PDOC='import sys, varp_jax
 for name in varp_jax.__all__:
     getattr(varp_jax, name)
