@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One command that installs everything on a fresh Debian/Ubuntu machine:
 #   - the apt packages for headless MuJoCo rendering (EGL + OSMesa, Mesa software drivers);
-#   - a virtual environment in .venv with varp-jax and its pinned dependencies (+ dev tools).
+#   - a virtual environment in .venv with varp-jax, its pinned dependencies, dev tools and Ray (sweeps).
 # Usage: bash scripts/setup.sh          (PYTHON=python3.12 bash scripts/setup.sh to pick Python)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,6 +23,6 @@ fi
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "varp-jax needs Python >= 3.11"'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev,sweep]"
 .venv/bin/python -c "import varp_jax.envs as e; print('[setup] ok: MUJOCO_GL =', e.ensure_gl())"
 echo "[setup] done. Activate with: source .venv/bin/activate"
