@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -125,6 +126,28 @@ class _VLMLabellerBase:
         with self._lock:
             self._run_cost += cost
 
+    def _ask_parsed(self, messages: list[dict], max_tokens: int, parse: Callable[[str], Any],
+                    rec: dict) -> tuple[list[str], Any]:
+        """Ask, and re-ask up to ``max_parse_retries`` times while ``parse(reply)`` is ``None``.
+
+        Returns all replies and the parsed value (``None`` if it stayed unreadable, counted in
+        ``parse_failures``); tokens and cost go into ``rec``."""
+        replies: list[str] = []
+        value = None
+        for attempt in range(self.cfg.max_parse_retries + 1):
+            if attempt:
+                self._stats.inc("parse_retries")
+                messages = [*messages, {"role": "assistant", "content": replies[-1]},
+                            {"role": "user", "content": self._reask_t}]
+            reply = self.client.chat(messages, max_tokens)
+            self._account(reply, rec)
+            replies.append(reply.text)
+            if (value := parse(reply.text)) is not None:
+                break
+        if value is None:
+            self._stats.inc("parse_failures")
+        return replies, value
+
     def _new_record(self, key: str, images: Sequence[np.ndarray], **fields: object) -> dict:
         return {"key": key, "kind": self.kind, "mode": self.mode, "task": self.task, "goal": self.goal,
                 "prompt_version": PROMPT_VERSION, "model": self.cfg.model,
@@ -228,20 +251,8 @@ class VLMPreferenceLabeller(_VLMLabellerBase):
         content2: list[dict] = [{"type": "text", "text": prompt2}]
         if self.cfg.label_stage_images:
             content2 += images
-        messages = [{"role": "user", "content": content2}]
-        replies, label = [], None
-        for attempt in range(self.cfg.max_parse_retries + 1):
-            if attempt:
-                self._stats.inc("parse_retries")
-                messages += [{"role": "assistant", "content": replies[-1]},
-                             {"role": "user", "content": self._reask_t}]
-            r2 = self.client.chat(messages, self.cfg.max_tokens_label)
-            self._account(r2, rec)
-            replies.append(r2.text)
-            if (label := parse_label(r2.text)) is not None:
-                break
-        if label is None:
-            self._stats.inc("parse_failures")
+        replies, label = self._ask_parsed([{"role": "user", "content": content2}],
+                                          self.cfg.max_tokens_label, parse_label, rec)
         rec.update(label_replies=replies, label=-1 if label is None else label, parse_failed=label is None)
         return rec
 

@@ -45,20 +45,8 @@ class VLMScoreLabeller(_VLMLabellerBase):
         rec = self._new_record(key, [image])
         content = [{"type": "text", "text": fill(self._score_t, goal=self.goal)},
                    *self._image_parts([image], ["Image"])]
-        messages = [{"role": "user", "content": content}]
-        replies, score = [], None
-        for attempt in range(self.cfg.max_parse_retries + 1):
-            if attempt:
-                self._stats.inc("parse_retries")
-                messages += [{"role": "assistant", "content": replies[-1]},
-                             {"role": "user", "content": self._reask_t}]
-            reply = self.client.chat(messages, self.cfg.max_tokens_score)
-            self._account(reply, rec)
-            replies.append(reply.text)
-            if (score := parse_score(reply.text)) is not None:
-                break
-        if score is None:
-            self._stats.inc("parse_failures")
+        replies, score = self._ask_parsed([{"role": "user", "content": content}],
+                                          self.cfg.max_tokens_score, parse_score, rec)
         rec.update(score_replies=replies, score=score, parse_failed=score is None)
         return rec
 
