@@ -95,3 +95,37 @@ def test_seed_axis_sharded_over_four_host_devices():
     res = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "OK sharded 4" in res.stdout
+
+
+def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
+    """``--seeds`` on 4 CPU devices: the fused SAC call runs with the seed axis sharded 4 ways."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys, json\n"
+        "os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=4'\n"
+        "import jax\n"
+        "import varp_jax.train as T\n"
+        "seen = []\n"
+        "orig = T._update_many_seeds\n"
+        "def spy(states, data, keys, cfg, k):\n"
+        "    seen.append(len(jax.tree.leaves(states.actor_params)[0].sharding.device_set))\n"
+        "    return orig(states, data, keys, cfg, k)\n"
+        "T._update_many_seeds = spy\n"
+        "from experiments.run import main\n"
+        "from varp_jax.config import RunConfig\n"
+        f"out = {str(tmp_path / 'sh')!r}\n"
+        "main(RunConfig(task='cheetah', method='sac', small=True, steps=1000, seeds='0,1,2,3', out=out,\n"
+        "               progress=False, eval_episodes=1, eval_every=1000, checkpoint_every=1000,\n"
+        "               num_envs=1))\n"
+        "assert seen and set(seen) == {4}, seen\n"
+        "print('OK', len(seen))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
+                         cwd=os.getcwd())
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "OK" in res.stdout
+    for s in range(4):
+        assert (tmp_path / "sh" / f"s{s}" / "summary.json").exists()
