@@ -27,6 +27,7 @@ from varp_jax.config import RunConfig
 from varp_jax.entropy import knn_distance
 from varp_jax.envs import canonical_name, family
 from varp_jax.envs.pool import EnvPool
+from varp_jax.metrics import misalignment, preference_accuracy
 from varp_jax.preferences import (
     EpisodeStore,
     FeedbackConfig,
@@ -254,7 +255,7 @@ class Trainer:
         if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
             self._reset_critic()
         self.last_reward_info.update(session_queries=float(n), session_labelled=float(stored),
-                                     label_accuracy=_decided_accuracy(labels, ret_a, ret_b))
+                                     label_accuracy=preference_accuracy(labels, ret_a, ret_b))
 
     def _reset_critic(self) -> None:
         fresh = sac.init(self._split(), self.obs_dim, self.act_dim, self.r.sac)
@@ -263,18 +264,17 @@ class Trainer:
                                                 critic_opt=fresh.critic_opt)
 
     def reward_metrics(self) -> dict[str, float]:
-        """Held-out reward-model accuracy (all stored episodes) and misalignment (recent episodes)."""
+        """Reward-model accuracy on 64 freshly drawn pairs of stored episodes (held-out pairs, not
+        held-out episodes) and misalignment on pairs of the 10 most recent episodes."""
         if not self.pref_based or len(self.store) < 4:
             return {}
-        from varp_jax.metrics import misalignment
-
         pred = Partial(self._predict, self.reward_state.params)
         out = {}
         length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
         for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
-            ia = self.rng.integers(lo, len(self.store), 64)
-            ib = self.rng.integers(lo, len(self.store), 64)
-            sa, sb = self.store._segments(ia, length, self.rng), self.store._segments(ib, length, self.rng)
+            rng = self.rng
+            ia, ib = rng.integers(lo, len(self.store), 64), rng.integers(lo, len(self.store), 64)
+            sa, sb = self.store._segments(ia, length, rng), self.store._segments(ib, length, rng)
             mis = misalignment(pred, (sa["obs"], sa["act"], sa["mask"]), (sb["obs"], sb["act"], sb["mask"]),
                                (sa["true_rewards"].sum(1), sb["true_rewards"].sum(1)))
             out[name] = 1.0 - mis if name == "reward_acc_heldout" else mis
@@ -541,12 +541,6 @@ class MultiSeedTrainer:
             for L in self.learners:
                 L.close()
             self.pool.close()
-
-
-def _decided_accuracy(labels: np.ndarray, ret_a: np.ndarray, ret_b: np.ndarray) -> float:
-    from varp_jax.metrics import preference_accuracy
-
-    return preference_accuracy(labels, ret_a, ret_b)
 
 
 def _progress(total: int, start: int, enabled: bool):
