@@ -57,9 +57,18 @@ def split_seeds(cfg: RunConfig) -> list[RunConfig]:
             for s in seeds]
 
 
+def jax_device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform} ({d.device_kind})"
+
+
 def main(cfg: RunConfig) -> dict | list[dict]:
     cfgs = split_seeds(cfg)
     rs = [check(c) for c in cfgs]
+    if len(rs) > 1 and rs[0].backend == "mjx":
+        raise SystemExit("error: --seeds is not supported with --backend mjx yet; start one run per seed")
     r = rs[0]
     if r.labeller == "vlm":
         who = f"VLM {cfg.vlm_model} ({'images with sketches' if r.images == 'sketch' else 'final frames'})"
@@ -78,9 +87,11 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         out = Path(q.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(q.to_json(), indent=2))
-    from varp_jax.train import MultiSeedTrainer, Trainer
+    from varp_jax.train import MultiSeedTrainer, make_trainer
 
-    summaries = Trainer(r).run() if len(rs) == 1 else MultiSeedTrainer(rs).run()
+    if r.backend == "mjx":
+        print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}")
+    summaries = make_trainer(r).run() if len(rs) == 1 else MultiSeedTrainer(rs).run()
     summaries = summaries if isinstance(summaries, list) else [summaries]
     for q, summary in zip(rs, summaries, strict=True):
         (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

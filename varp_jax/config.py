@@ -58,8 +58,9 @@ class RunConfig:
     auto: preset."""
     selection: Literal["auto", "uniform", "disagreement", "entropy"] = "auto"
     """Query selection rule (B-Pref). auto: preset."""
-    utd: float = 1.0
-    """SAC gradient steps per environment step."""
+    utd: float | None = None
+    """SAC gradient steps per environment step. None: 1 on the CPU backend (B-Pref), 1/16 on MJX
+    (thousands of environments: fewer, larger-batch-per-step updates; ours)."""
     update_every: int = 50
     """Pool steps between fused SAC calls (each call runs update_every * num_envs * utd steps in one scan)."""
     eval_every: int | None = None
@@ -84,5 +85,11 @@ class RunConfig:
     """Stop querying the VLM once this much has been spent (training goes on with the labels it has)."""
     max_queries: int | None = None
     """Stop querying the VLM after this many requests."""
+    backend: Literal["cpu", "mjx"] = "cpu"
+    """cpu: MuJoCo/dm_control/MetaWorld in worker processes (every task). mjx: walker and cheetah
+    batched in MJX on the accelerator, the whole collect-and-learn loop jitted (varp_jax.mjx)."""
+    mjx_solver_iterations: int = 10
+    """MJX backend: at most this many Newton iterations of the constraint solver (dm_control: 100 to a
+    1e-8 tolerance; 10 matches it to 1e-5 on one step, see tests/test_mjx.py)."""
     progress: bool = True
     """Show a progress bar."""

@@ -42,6 +42,9 @@ FAMILY: dict[str, dict[str, Any]] = {
     ),
 }
 
+# The MJX backend (walker, cheetah): environments batched on the accelerator. Ours.
+MJX: dict[str, Any] = dict(num_envs=128, utd=1 / 16)
+
 # method -> what it changes. lam for varp: ours (the paper gives none).
 METHOD: dict[str, dict[str, Any]] = {
     "varp": dict(lam=0.01, segment="episode", images="sketch", labeller_kind="preference", unsup=True),

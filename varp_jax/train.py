@@ -64,6 +64,8 @@ class Resolved:
     reward: rm.RewardConfig
     feedback: FeedbackConfig
     reward_epochs: int
+    utd: float = 1.0
+    backend: str = "cpu"
 
     def to_json(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self), default=str))
@@ -112,13 +114,27 @@ def resolve(cfg: RunConfig) -> Resolved:
                         max_feedback=pick(cfg.max_feedback, "max_feedback"),
                         segment_kind=seg or "window",
                         selection="uniform" if cfg.selection == "auto" else cfg.selection)
-    out = cfg.out or f"runs/{task}-{cfg.method}-s{cfg.seed}"
+    utd = 1.0 if cfg.utd is None else float(cfg.utd)
+    num_envs = pick(cfg.num_envs, "num_envs")
+    if cfg.backend == "mjx":
+        from varp_jax.presets import MJX
+
+        if task not in ("walker-walk", "cheetah-run"):
+            raise ValueError(f"--backend mjx has walker-walk and cheetah-run; {task!r} runs on the CPU "
+                             f"backend (drop --backend mjx)")
+        utd = MJX["utd"] if cfg.utd is None else float(cfg.utd)
+        num_envs = MJX["num_envs"] if cfg.num_envs is None else cfg.num_envs
+    if utd <= 0:
+        raise ValueError(f"--utd must be > 0, got {utd}")
+    tag = "-mjx" if cfg.backend == "mjx" else ""
+    out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
-                    steps=pick(cfg.steps, "steps"), num_envs=pick(cfg.num_envs, "num_envs"),
+                    steps=pick(cfg.steps, "steps"), num_envs=num_envs,
                     seed_steps=seed_steps, unsup_steps=unsup, images=images,
                     labeller_kind=p["labeller_kind"], eval_every=pick(cfg.eval_every, "eval_every"),
                     checkpoint_every=pick(cfg.checkpoint_every, "checkpoint_every"), sac=sac_cfg,
-                    reward=r_cfg, feedback=fb, reward_epochs=p["reward_epochs"])
+                    reward=r_cfg, feedback=fb, reward_epochs=p["reward_epochs"], utd=utd,
+                    backend=cfg.backend)
 
 
 @jax.jit
@@ -484,7 +500,7 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
         raise RuntimeError(f"seeds resumed at different steps {[L.step for L in learners]}; resume them "
                            f"one by one")
     obs = pool.reset().reshape(S, n, -1)
-    k_steps = max(1, int(r.run.update_every * n * r.run.utd))
+    k_steps = max(1, int(r.run.update_every * n * r.utd))
     pending = 0
     t0, s0 = time.time(), learners[0].step
     bar = _progress(r.steps, s0, r.run.progress)
@@ -589,4 +605,14 @@ def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> di
     r = resolve(cfg)
     if reward_net is not None:
         r = dataclasses.replace(r, reward=dataclasses.replace(r.reward, net=reward_net))
-    return Trainer(r, labeller=labeller).run()
+    return make_trainer(r, labeller=labeller).run()
+
+
+def make_trainer(r: Resolved, labeller: Any = None) -> Trainer:
+    """The trainer of ``r.backend``: :class:`Trainer` (CPU pools) or
+    :class:`varp_jax.mjx.loop.MJXTrainer` (the jitted MJX loop)."""
+    if r.backend == "mjx":
+        from varp_jax.mjx.loop import MJXTrainer
+
+        return MJXTrainer(r, labeller=labeller)
+    return Trainer(r, labeller=labeller)

@@ -2,7 +2,7 @@
 # Assemble README.md from the section files in docs/readme/ (edit those, then run this).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-parts=(_head pipeline sketch sac reward vlm pref_accuracy sweep library benchmarks _gpu _status)
+parts=(_head pipeline sketch sac reward vlm pref_accuracy sweep mjx library benchmarks _gpu _status)
 : > README.md
 for p in "${parts[@]}"; do
   f="docs/readme/$p.md"

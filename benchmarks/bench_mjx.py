@@ -1,0 +1,109 @@
+"""MJX backend throughput: env steps/s of the batched MJX environments alone, and of the whole
+jitted collect-and-learn chunk (policy, MJX step, reward prediction, ring insertion, SAC updates).
+
+``python -m benchmarks.bench_mjx`` (CPU-sized: 8 and 32 environments) or ``--full`` (1024 and 4096,
+for the GPU machine). Rows: ``env`` = ``lax.scan`` of ``task.step`` with random actions;
+``loop`` = :func:`varp_jax.mjx.loop.run_chunks` with the DMC SAC preset at the MJX ``utd`` (1/16),
+learned-reward prediction on. Compile time is reported separately and excluded from the rates.
+Writes ``runs/benchmarks/bench_mjx.json``. Never asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+from jax.tree_util import Partial
+
+from benchmarks.common import print_table, write_json
+from varp_jax import reward_model as rm
+from varp_jax import sac
+from varp_jax.mjx.envs import make_mjx_task
+from varp_jax.mjx.loop import init_carry, run_chunks
+from varp_jax.presets import MJX
+
+
+def bench_env(task, b: int, steps: int) -> dict:
+    @jax.jit
+    def roll(state, key):
+        def body(s, k):
+            k1, k2 = jax.random.split(k)
+            a = jax.random.uniform(k1, (b, task.act_dim), minval=-1, maxval=1)
+            s, out = task.step(s, a, k2)
+            return s, out.reward.mean()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    state = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), b)
+    t0 = time.perf_counter()
+    state, r = jax.block_until_ready(roll(state, jax.random.key(1)))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, r = jax.block_until_ready(roll(state, jax.random.key(2)))
+    dt = time.perf_counter() - t0
+    return {
+        "task": task.name,
+        "what": "env",
+        "num_envs": b,
+        "steps": steps * b,
+        "compile_s": compile_s,
+        "env_steps_per_s": steps * b / dt,
+    }
+
+
+def bench_loop(task, b: int, chunks: int, k: int = 50) -> dict:
+    cfg = sac.sac_preset(task.domain)
+    n_upd = max(1, round(MJX["utd"] * k * b))
+    st = sac.init(jax.random.key(0), task.obs_dim, task.act_dim, cfg)
+    rs = rm.init(jax.random.key(1), task.obs_dim, task.act_dim, rm.RewardConfig())
+    cap = (1_000_000 // b) * b
+    carry = init_carry(task, jax.random.key(2), b, cap, min(b, 64), st, rs.params)
+    predict = Partial(rm.predict)
+    kw = dict(k_steps=k, n_updates=n_upd, seed_steps=0, phase="learned", cfg=cfg, predict=predict)
+    t0 = time.perf_counter()
+    carry, _ = run_chunks(task, carry, jnp.asarray(1, jnp.int32), **kw)
+    jax.block_until_ready(carry.step)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    carry, m = run_chunks(task, carry, jnp.asarray(chunks, jnp.int32), **kw)
+    jax.block_until_ready(carry.step)
+    dt = time.perf_counter() - t0
+    steps = chunks * k * b
+    return {
+        "task": task.name,
+        "what": "loop",
+        "num_envs": b,
+        "steps": steps,
+        "sac_updates": chunks * n_upd,
+        "compile_s": compile_s,
+        "env_steps_per_s": steps / dt,
+        "sac_updates_per_s": chunks * n_upd / dt,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--full", action="store_true", help="1024 and 4096 environments (GPU sizes)")
+    p.add_argument("--tasks", nargs="*", default=["walker", "cheetah"])
+    p.add_argument("--envs", type=int, nargs="*", default=None)
+    p.add_argument("--no-loop", action="store_true", help="environment steps only")
+    args = p.parse_args()
+    envs = args.envs or ([1024, 4096] if args.full else [8, 32])
+    steps = 200 if args.full else 20
+    rows = []
+    for name in args.tasks:
+        task = make_mjx_task(name)
+        for b in envs:
+            rows.append(bench_env(task, b, steps))
+            print_table(rows[-1:])
+            if not args.no_loop:
+                rows.append(bench_loop(task, b, chunks=4 if args.full else 1, k=50 if args.full else 5))
+                print_table(rows[-1:])
+    print_table(rows)
+    write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])
+
+
+if __name__ == "__main__":
+    main()

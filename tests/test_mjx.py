@@ -1,0 +1,162 @@
+"""The MJX backend: environments against dm_control, and the jitted loop end to end (CPU JAX, tiny).
+
+The one-step test copies dm_control states (after a random number of random steps, so some are in
+contact with the floor) into MJX and compares the next observation and reward.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from experiments import run as run_cli
+from varp_jax.config import RunConfig
+from varp_jax.envs.dmc_env import DMCEnv
+from varp_jax.mjx.envs import make_mjx_task, set_state
+
+OBS_TOL = 1e-3  # float32 MJX vs float64 MuJoCo after one control step (measured: ~1.2e-5)
+REWARD_TOL = 1e-4
+
+
+def _cpu_states(domain: str, task: str, n: int, seed: int = 0):
+    cpu = DMCEnv(domain, task)
+    rng = np.random.default_rng(seed)
+    qpos, qvel, obs, acts, next_obs, rewards = [], [], [], [], [], []
+    for ep in range(n):
+        o = cpu.reset(seed=ep)
+        for _ in range(int(rng.integers(0, 80))):
+            o, *_ = cpu.step(rng.uniform(-1, 1, cpu.act_dim))
+        ph = cpu._env.physics
+        qpos.append(ph.data.qpos.copy())
+        qvel.append(ph.data.qvel.copy())
+        obs.append(o)
+        a = rng.uniform(-1, 1, cpu.act_dim)
+        acts.append(a)
+        o2, r, *_ = cpu.step(a)
+        next_obs.append(o2)
+        rewards.append(r)
+    return tuple(np.asarray(x) for x in (qpos, qvel, obs, acts, next_obs, rewards))
+
+
+@pytest.mark.parametrize("name", ["walker", "cheetah"])
+def test_one_step_matches_dm_control(name):
+    task = make_mjx_task(name)
+    domain, tk = task.name.split("-")
+    qpos, qvel, obs, acts, next_obs, rewards = _cpu_states(domain, tk, 6)
+    st = set_state(task, qpos, qvel)
+    assert np.abs(np.asarray(st.obs) - obs).max() < OBS_TOL
+    _, out = jax.jit(task.step)(st, jnp.asarray(acts, jnp.float32), jax.random.key(0))
+    assert out.next_obs.shape == (6, task.obs_dim) == next_obs.shape
+    assert np.abs(np.asarray(out.next_obs) - next_obs).max() < OBS_TOL
+    assert np.abs(np.asarray(out.reward) - rewards).max() < REWARD_TOL
+    assert rewards.std() > 0  # the states differ: the comparison is not of six copies of one number
+
+
+def test_too_few_solver_iterations_are_visible():
+    """The cap on solver iterations matters (it is why the default is 10, not 4): with one
+    iteration a walker state in contact drifts from dm_control's."""
+    qpos, qvel, _, acts, next_obs, _ = _cpu_states("walker", "walk", 6)
+    task = make_mjx_task("walker", solver_iterations=1, ls_iterations=1)
+    _, out = jax.jit(task.step)(
+        set_state(task, qpos, qvel), jnp.asarray(acts, jnp.float32), jax.random.key(0)
+    )
+    assert np.abs(np.asarray(out.next_obs) - next_obs).max() > OBS_TOL
+
+
+def test_com_velocity_equals_mujoco_sensor():
+    task = make_mjx_task("walker")
+    m = task.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(1)
+    d.qpos[:] = rng.uniform(-0.3, 0.3, m.nq)
+    d.qvel[:] = rng.normal(size=m.nv)
+    mujoco.mj_forward(m, d)
+    st = set_state(task, d.qpos[None], d.qvel[None])
+    v = jax.vmap(task._com_velocity)(st.data)[0]
+    np.testing.assert_allclose(np.asarray(v), d.sensordata[:3], atol=1e-4)
+
+
+def test_reset_distributions():
+    walker = make_mjx_task("walker")
+    st = jax.jit(walker.reset, static_argnums=1)(jax.random.key(0), 256)
+    q = np.asarray(st.data.qpos)
+    m = walker.mj_model
+    rooty = q[:, m.jnt_qposadr[2]]
+    assert rooty.min() < -2.5 and rooty.max() > 2.5  # unlimited hinge: uniform in [-pi, pi]
+    for j in np.flatnonzero(m.jnt_limited):
+        lo, hi = m.jnt_range[j]
+        v = q[:, m.jnt_qposadr[j]]
+        assert lo - 1e-6 <= v.min() and v.max() <= hi + 1e-6 and v.std() > 0.1 * (hi - lo)
+    assert np.all(q[:, 0] == 0) and np.all(q[:, 1] == 0)  # slide joints are not randomised
+    cheetah = make_mjx_task("cheetah")
+    st = jax.jit(cheetah.reset, static_argnums=1)(jax.random.key(0), 4)
+    assert np.all(np.asarray(st.data.time) == 0)  # after the 200 settling steps, as dm_control
+    assert np.abs(np.asarray(st.data.qvel)).max() < 5.0
+    assert len({tuple(np.round(x, 4)) for x in np.asarray(st.obs)}) == 4
+
+
+def test_time_limit_resets_the_batch():
+    task = make_mjx_task("cheetah", action_repeat=250)  # 4 control steps per episode
+    assert task.max_episode_steps == 4
+    st = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), 3)
+    step = jax.jit(task.step)
+    for i in range(4):
+        st, out = step(st, jnp.zeros((3, task.act_dim)), jax.random.key(i + 1))
+        assert bool(out.truncated) == (i == 3)
+    assert int(st.t) == 0
+    assert not np.allclose(np.asarray(st.obs), np.asarray(out.next_obs))  # next_obs is the last state
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="MJX backend has"):
+        make_mjx_task("hopper-hop")
+    with pytest.raises(SystemExit, match="mjx"):
+        run_cli.check(RunConfig(task="soccer", backend="mjx"))
+
+
+def _cfg(out: Path, **kw) -> RunConfig:
+    base = dict(
+        task="cheetah",
+        method="varp",
+        labeller="scripted",
+        backend="mjx",
+        small=True,
+        steps=8000,
+        num_envs=4,
+        out=str(out),
+        eval_episodes=2,
+        log_every=2000,
+        progress=False,
+    )
+    base.update(kw)
+    return RunConfig(**base)
+
+
+def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
+    """A preference run on the jitted loop: feedback sessions happen, the learned reward is trained,
+    metrics/eval/checkpoints land in the usual run directory, and --resume continues it."""
+    out = tmp_path / "run"
+    run_cli.main(_cfg(out, steps=4000))
+    assert "backend: MJX" in capsys.readouterr().out
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 4000 and rows[-1]["episodes"] == 4
+    assert (out / "checkpoints" / "LATEST").exists()
+    run_cli.main(_cfg(out, steps=8000, resume=True))
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows]
+    assert steps == sorted(steps) and steps[-1] == 8000
+    last = rows[-1]
+    assert last["episodes"] == 8
+    assert last["labels_used"] > 0 and last["queries"] > 0
+    assert np.isfinite(last["sac_critic_loss"]) and last["sac_critic_loss"] > 0
+    assert "time_device_loop" in last
+    evals = [json.loads(x) for x in (out / "eval.jsonl").read_text().splitlines()]
+    assert evals[-1]["step"] == 8000 and np.isfinite(evals[-1]["eval_return"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 8000
