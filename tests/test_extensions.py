@@ -284,8 +284,13 @@ def test_custom_labeller_is_called_and_its_labels_are_stored(custom_run) -> None
     assert len(lab.calls) >= 2 and sum(lab.calls) == len(lab.given)
     stored = np.asarray(trainer.prefs.arrays().label)
     given = np.asarray(lab.given)
-    assert len(stored) == int((given != -1).sum()) == summary["labels_used"] > 0
-    np.testing.assert_array_equal(np.sort(stored), np.sort(given[given != -1]))
+    # a pair drawn twice in one session is answered once (labels.jsonl cache) and stored twice, as
+    # B-Pref stores every drawn pair: so stored >= answered, and the answered labels are all stored
+    answered = given[given != -1]
+    assert len(stored) == summary["labels_used"] >= len(answered) > 0
+    assert len(stored) - len(answered) <= 0.2 * len(answered)  # duplicates are rare, not the rule
+    for v in (0.0, 0.5, 1.0):
+        assert (stored == v).sum() >= (answered == v).sum()
     rows = [json.loads(x) for x in (out / "labels.jsonl").read_text().splitlines()]
     assert {r["labeller"] for r in rows} == {"closer-to-goal"} and len(rows) == len(given)
 

@@ -127,6 +127,21 @@ def test_smoke_run_writes_everything(run_method, method: str) -> None:
         assert "labels_used" not in s and not (out / "labels.jsonl").exists()
 
 
+def test_log_frequency_does_not_change_the_run(run_method, tmp_path: Path) -> None:
+    """Metrics draw from their own random stream: logging three times less often asks the same
+    queries and ends with the same agent."""
+    out_a, _ = run_method("pebble")
+    out_b = tmp_path / "sparse-log"
+    run_cli.main(small_cfg(out_b, "pebble", log_every=1500))
+    keys = lambda out: [r["key"] for r in read_jsonl(out / "labels.jsonl")]
+    assert keys(out_a) == keys(out_b) and len(keys(out_a)) > 0
+    last_a, last_b = read_jsonl(out_a / "metrics.jsonl")[-1], read_jsonl(out_b / "metrics.jsonl")[-1]
+    assert last_a["step"] == last_b["step"] == STEPS
+    np.testing.assert_allclose(last_a["sac_critic_loss"], last_b["sac_critic_loss"], rtol=1e-4)
+    assert read_jsonl(out_a / "eval.jsonl")[-1]["eval_return"] == pytest.approx(
+        read_jsonl(out_b / "eval.jsonl")[-1]["eval_return"], rel=1e-4)
+
+
 # ---------------------------------------------------------------------------------------------- resume
 def test_resume_after_sigkill(tmp_path: Path) -> None:
     out = tmp_path / "run"

@@ -174,6 +174,8 @@ class Trainer:
         self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
         self.schedule = FeedbackSchedule(r.feedback)
         self.rng = np.random.default_rng(r.run.seed)
+        # metrics draw their pairs from their own stream, so --log-every never changes the training run
+        self.metrics_rng = np.random.default_rng([r.run.seed, 1])
         self.step = 0
         self.episodes = 0
         self.recent: list[dict[str, Any]] = []
@@ -198,6 +200,7 @@ class Trainer:
         return {"step": self.step, "episodes": self.episodes, "replay": self.replay.state_dict(),
                 "store": self.store.state_dict(), "prefs": self.prefs.state_dict(),
                 "schedule": self.schedule.state_dict(), "rng": self.rng.bit_generator.state,
+                "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self.recent[-100:]}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
@@ -208,6 +211,8 @@ class Trainer:
         self.prefs.load_state_dict(host["prefs"])
         self.schedule.load_state_dict(host["schedule"])
         self.rng.bit_generator.state = host["rng"]
+        if "metrics_rng" in host:  # absent in checkpoints written before it existed
+            self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
 
     def _timed(self, name: str, t0: float) -> None:
@@ -288,7 +293,7 @@ class Trainer:
         out = {}
         length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
         for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
-            rng = self.rng
+            rng = self.metrics_rng
             ia, ib = rng.integers(lo, len(self.store), 64), rng.integers(lo, len(self.store), 64)
             sa, sb = self.store._segments(ia, length, rng), self.store._segments(ib, length, rng)
             mis = misalignment(pred, (sa["obs"], sa["act"], sa["mask"]), (sb["obs"], sb["act"], sb["mask"]),

@@ -16,7 +16,6 @@ checkpoints are those of the CPU backend (:class:`varp_jax.train.Trainer` is reu
 but collection).
 """
 
-from __future__ import annotations
 
 import functools
 import math
@@ -253,7 +252,7 @@ _PREDICT = Partial(rm.predict)
 class _RingReplay:
     """What :meth:`Trainer.feedback_session` needs of a replay buffer, over the device ring."""
 
-    def __init__(self, trainer: MJXTrainer):
+    def __init__(self, trainer: "MJXTrainer"):
         self.t = trainer
 
     def relabel(self, reward_fn: Partial) -> None:
@@ -312,6 +311,7 @@ class MJXTrainer(Trainer):
         self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
         self.schedule = FeedbackSchedule(r.feedback)
         self.rng = np.random.default_rng(r.run.seed)
+        self.metrics_rng = np.random.default_rng([r.run.seed, 1])
         self.step = 0
         self.episodes = 0
         self.recent: list[dict[str, Any]] = []
@@ -365,6 +365,7 @@ class MJXTrainer(Trainer):
             "prefs": self.prefs.state_dict(),
             "schedule": self.schedule.state_dict(),
             "rng": self.rng.bit_generator.state,
+            "metrics_rng": self.metrics_rng.bit_generator.state,
             "recent": self.recent[-100:],
         }
 
@@ -378,6 +379,7 @@ class MJXTrainer(Trainer):
         self.prefs.load_state_dict(host["prefs"])
         self.schedule.load_state_dict(host["schedule"])
         self.rng.bit_generator.state = host["rng"]
+        self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
 
     # ------------------------------------------------------------------ host side of episodes
