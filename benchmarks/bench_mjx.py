@@ -98,11 +98,12 @@ def main() -> None:
         for b in envs:
             rows.append(bench_env(task, b, steps))
             print_table(rows[-1:])
+            write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])  # after each row
             if not args.no_loop:
-                rows.append(bench_loop(task, b, chunks=4 if args.full else 1, k=50 if args.full else 5))
+                rows.append(bench_loop(task, b, chunks=2 if args.full else 1, k=50 if args.full else 5))
                 print_table(rows[-1:])
+                write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])
     print_table(rows)
-    write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])
 
 
 if __name__ == "__main__":
