@@ -170,7 +170,14 @@ class Trainer:
         self.sac_state = sac.init(k1, d, a, r.sac)
         self.reward_state = rm.init(k2, d, a, r.reward)
         self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
-        self.store = EpisodeStore(max_size=100)
+        self._init_host_side(labeller)
+
+    def _init_host_side(self, labeller: Any, store_size: int = 100) -> None:
+        """Preference data, schedule, RNG streams, counters, labeller, reward-model functions, logs
+        and checkpointer: everything a trainer holds besides environments, replay and agent (shared
+        with :class:`varp_jax.mjx.loop.MJXTrainer`)."""
+        r = self.r
+        self.store = EpisodeStore(max_size=store_size)
         self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
         self.schedule = FeedbackSchedule(r.feedback)
         self.rng = np.random.default_rng(r.run.seed)

@@ -18,7 +18,6 @@ physics steps (walker: 10 = 0.025 s / 0.0025 s; cheetah: 1), and an episode is 1
   per-environment select, which would pay cheetah's 200 settling steps at every step).
 """
 
-
 import dataclasses
 import functools
 from typing import Any, NamedTuple

@@ -16,7 +16,6 @@ checkpoints are those of the CPU backend (:class:`varp_jax.train.Trainer` is reu
 but collection).
 """
 
-
 import functools
 import math
 import time
@@ -32,9 +31,8 @@ from varp_jax import reward_model as rm
 from varp_jax import sac
 from varp_jax.entropy import knn_distance
 from varp_jax.mjx.envs import EnvState, MJXTask, make_mjx_task, set_state
-from varp_jax.preferences import EpisodeStore, FeedbackSchedule, PreferenceBuffer
-from varp_jax.run_io import Checkpointer, MetricsLog, NonFiniteError, make_labeller
-from varp_jax.train import Resolved, Trainer, _postfix, _progress
+from varp_jax.run_io import NonFiniteError
+from varp_jax.train import Resolved, Trainer, _postfix, _progress, with_labeller
 
 
 class Ring(NamedTuple):
@@ -267,6 +265,8 @@ class MJXTrainer(Trainer):
     """:class:`~varp_jax.train.Trainer` with collection on the device (see the module docstring)."""
 
     def __init__(self, r: Resolved, labeller: Any = None):  # noqa: D107 -- Trainer's state, no pool
+        if labeller is not None:
+            r = with_labeller(r, labeller)
         self.r = r
         self.task = make_mjx_task(
             r.task,
@@ -291,10 +291,8 @@ class MJXTrainer(Trainer):
         self.key, k1, k2, k3 = jax.random.split(self.key, 4)
         self.reward_state = rm.init(k2, d, a, r.reward)
         net = r.reward.net
-        self._predict = rm.predict if net is None else functools.partial(rm.predict, net=net)
         # one object per network, so jit's cache (keyed on it) is shared by trainers in a process
         self._predict_static = _PREDICT if net is None else Partial(rm.predict, net=net)
-        self._pref_probs = rm.pref_probs if net is None else functools.partial(rm.pref_probs, net=net)
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
         self.m_eps = min(r.num_envs, 64)
         self.carry = init_carry(
@@ -307,24 +305,8 @@ class MJXTrainer(Trainer):
             jax.tree.map(jnp.copy, self.reward_state.params),
         )
         self.replay = _RingReplay(self)
-        self.store = EpisodeStore(max_size=max(100, self.m_eps))
-        self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
-        self.schedule = FeedbackSchedule(r.feedback)
-        self.rng = np.random.default_rng(r.run.seed)
-        self.metrics_rng = np.random.default_rng([r.run.seed, 1])
-        self.step = 0
-        self.episodes = 0
-        self.recent: list[dict[str, Any]] = []
-        self.labeller = (
-            labeller if labeller is not None else (make_labeller(r, self.out) if self.pref_based else None)
-        )
-        self.ckpt = Checkpointer(self.out / "checkpoints")
-        self.log = MetricsLog(self.out, tensorboard=True)
-        self.last_reward_info: dict[str, float] = {}
-        self._eval_pool = None
-        self._eval_obs = None
+        self._init_host_side(labeller, store_size=max(100, self.m_eps))
         self._render_env = None
-        self.timers: dict[str, float] = {}
 
     # sac_state lives in the carry (Trainer's feedback/reset/evaluate code reads and writes it)
     @property
@@ -352,8 +334,9 @@ class MJXTrainer(Trainer):
             if cap != self.capacity:
                 self.capacity = cap
                 c = self.carry
-                self.carry = init_carry(self.task, self.key, self.r.num_envs, cap, self.m_eps, c.sac,
-                                        c.reward_params)
+                self.carry = init_carry(
+                    self.task, self.key, self.r.num_envs, cap, self.m_eps, c.sac, c.reward_params
+                )
         super().maybe_resume()
 
     def host_state(self) -> dict[str, Any]:
