@@ -43,6 +43,7 @@ FAMILY: dict[str, dict[str, Any]] = {
 }
 
 # The MJX backend (walker, cheetah): environments batched on the accelerator. Ours.
+MJX_TASKS = ("walker-walk", "cheetah-run")
 MJX: dict[str, Any] = dict(num_envs=128, utd=1 / 16)
 
 # method -> what it changes. lam for varp: ours (the paper gives none).

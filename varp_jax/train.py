@@ -35,7 +35,7 @@ from varp_jax.preferences import (
     PreferenceBuffer,
     select_queries,
 )
-from varp_jax.presets import preset
+from varp_jax.presets import MJX, MJX_TASKS, preset
 from varp_jax.replay import ReplayBuffer
 from varp_jax.run_io import Checkpointer, MetricsLog, NonFiniteError, label_cached, make_labeller
 
@@ -114,16 +114,14 @@ def resolve(cfg: RunConfig) -> Resolved:
                         max_feedback=pick(cfg.max_feedback, "max_feedback"),
                         segment_kind=seg or "window",
                         selection="uniform" if cfg.selection == "auto" else cfg.selection)
-    utd = 1.0 if cfg.utd is None else float(cfg.utd)
-    num_envs = pick(cfg.num_envs, "num_envs")
+    backend = dict(utd=1.0, num_envs=p["num_envs"])
     if cfg.backend == "mjx":
-        from varp_jax.presets import MJX
-
-        if task not in ("walker-walk", "cheetah-run"):
-            raise ValueError(f"--backend mjx has walker-walk and cheetah-run; {task!r} runs on the CPU "
+        if task not in MJX_TASKS:
+            raise ValueError(f"--backend mjx has {', '.join(MJX_TASKS)}; {task!r} runs on the CPU "
                              f"backend (drop --backend mjx)")
-        utd = MJX["utd"] if cfg.utd is None else float(cfg.utd)
-        num_envs = MJX["num_envs"] if cfg.num_envs is None else cfg.num_envs
+        backend = MJX
+    utd = backend["utd"] if cfg.utd is None else float(cfg.utd)
+    num_envs = backend["num_envs"] if cfg.num_envs is None else cfg.num_envs
     if utd <= 0:
         raise ValueError(f"--utd must be > 0, got {utd}")
     tag = "-mjx" if cfg.backend == "mjx" else ""
@@ -204,16 +202,22 @@ class Trainer:
         return {"sac": self.sac_state, "reward": self.reward_state, "key": self.key}
 
     def host_state(self) -> dict[str, Any]:
-        return {"step": self.step, "episodes": self.episodes, "replay": self.replay.state_dict(),
-                "store": self.store.state_dict(), "prefs": self.prefs.state_dict(),
-                "schedule": self.schedule.state_dict(), "rng": self.rng.bit_generator.state,
-                "metrics_rng": self.metrics_rng.bit_generator.state,
-                "recent": self.recent[-100:]}
+        return {**self._host_side_state(), "replay": self.replay.state_dict()}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
-        self.step, self.episodes = int(host["step"]), int(host["episodes"])
         self.replay.load_state_dict(host["replay"])
+        self._load_host_side(host)
+
+    def _host_side_state(self) -> dict[str, Any]:
+        """What :meth:`_init_host_side` set up, as it stands (for checkpoints)."""
+        return {"step": self.step, "episodes": self.episodes, "store": self.store.state_dict(),
+                "prefs": self.prefs.state_dict(), "schedule": self.schedule.state_dict(),
+                "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
+                "recent": self.recent[-100:]}
+
+    def _load_host_side(self, host: dict[str, Any]) -> None:
+        self.step, self.episodes = int(host["step"]), int(host["episodes"])
         self.store.load_state_dict(host["store"])
         self.prefs.load_state_dict(host["prefs"])
         self.schedule.load_state_dict(host["schedule"])
@@ -335,9 +339,12 @@ class Trainer:
         """Train to ``steps``; the environment pools, logs and labeller are closed however it ends
         (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
         try:
-            return run_learners([self], self.pool)[0]
+            return self._run()
         finally:
             self.close()
+
+    def _run(self) -> dict[str, Any]:
+        return run_learners([self], self.pool)[0]
 
     def close(self) -> None:
         """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
@@ -360,9 +367,12 @@ class Trainer:
         # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
         self.log.truncate_after(self.step)
 
-    def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar) -> None:
-        """Feedback, logging, evaluation and checkpointing due at the current step."""
-        r, n = self.r, self.r.num_envs
+    def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar,
+                   prev: int | None = None) -> None:
+        """Feedback, logging, evaluation and checkpointing due at the current step; ``prev``: the step
+        before the last advance (default: one pool step, ``num_envs``, earlier)."""
+        r = self.r
+        n = self.step - prev if prev is not None else r.num_envs
         if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
             tc = time.perf_counter()
             self.feedback_session()

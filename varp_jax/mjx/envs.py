@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-MJX_TASKS = ("walker-walk", "cheetah-run")
+from varp_jax.presets import MJX_TASKS
 
 
 class EnvState(NamedTuple):

@@ -32,7 +32,7 @@ from varp_jax import sac
 from varp_jax.entropy import knn_distance
 from varp_jax.mjx.envs import EnvState, MJXTask, make_mjx_task, set_state
 from varp_jax.run_io import NonFiniteError
-from varp_jax.train import Resolved, Trainer, _postfix, _progress, with_labeller
+from varp_jax.train import Resolved, Trainer, _progress, with_labeller
 
 
 class Ring(NamedTuple):
@@ -340,30 +340,14 @@ class MJXTrainer(Trainer):
         super().maybe_resume()
 
     def host_state(self) -> dict[str, Any]:
-        return {
-            "capacity": self.capacity,
-            "step": self.step,
-            "episodes": self.episodes,
-            "store": self.store.state_dict(),
-            "prefs": self.prefs.state_dict(),
-            "schedule": self.schedule.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "metrics_rng": self.metrics_rng.bit_generator.state,
-            "recent": self.recent[-100:],
-        }
+        return {**self._host_side_state(), "capacity": self.capacity}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         c = jax_state["carry"]
         env = set_state(self.task, c.env["qpos"], c.env["qvel"])
         self.carry = Carry(env._replace(t=jnp.asarray(c.env["t"], jnp.int32)), *c[1:])
         self.reward_state, self.key = jax_state["reward"], jax_state["key"]
-        self.step, self.episodes = int(host["step"]), int(host["episodes"])
-        self.store.load_state_dict(host["store"])
-        self.prefs.load_state_dict(host["prefs"])
-        self.schedule.load_state_dict(host["schedule"])
-        self.rng.bit_generator.state = host["rng"]
-        self.metrics_rng.bit_generator.state = host["metrics_rng"]
-        self.recent = list(host["recent"])
+        self._load_host_side(host)
 
     # ------------------------------------------------------------------ host side of episodes
     def _frame(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -395,9 +379,9 @@ class MJXTrainer(Trainer):
         flat = lambda x: jnp.asarray(x.reshape(-1, x.shape[-1]))
         learned = np.asarray(self._predict(self.reward_state.params, flat(ep.obs), flat(ep.act)))
         learned = learned.reshape(ep.reward.shape).sum(0)
-        for j in range(min(len(last), 20)):
+        for j in range(min(self.m_eps, 20)):
             self.recent.append(
-                {"return": float(last[j]), "success": None, "learned_return": float(learned[j % self.m_eps])}
+                {"return": float(last[j]), "success": None, "learned_return": float(learned[j])}
             )
         self.recent = self.recent[-20:]
         # the next episode's path starts at its reset state
@@ -411,16 +395,6 @@ class MJXTrainer(Trainer):
         return {"eval_return": float(jnp.mean(ret))}
 
     # ------------------------------------------------------------------ main loop
-    def _phase(self) -> str:
-        p = self._phase_reward()
-        return {"true": "true", "entropy": "entropy", "learned": "learned"}[p]
-
-    def run(self) -> dict[str, Any]:
-        try:
-            return self._run()
-        finally:
-            self.close()
-
     def _run(self) -> dict[str, Any]:
         r = self.r
         self.maybe_resume()
@@ -447,7 +421,7 @@ class MJXTrainer(Trainer):
                 k_steps=K,
                 n_updates=self.n_updates,
                 seed_steps=r.seed_steps,
-                phase=self._phase(),
+                phase=self._phase_reward(),
                 cfg=r.sac,
                 predict=self._predict_static if self.pref_based else None,
             )
@@ -463,34 +437,11 @@ class MJXTrainer(Trainer):
             if not all(np.isfinite(v) for v in info.values()):
                 raise NonFiniteError(f"SAC loss is not finite at step {self.step} ({self.out}): {info}")
             bar.update(self.step - prev)
-            self._after_call(info, prev, t0, s0, bar)
+            self.after_step(info, t0, s0, bar, prev=prev)
         bar.close()
         return {"steps": self.step, "wall_s": time.time() - t0, **self._row(info, 0.0)}
 
-    def _after_call(self, info: dict[str, float], prev: int, t0: float, s0: int, bar) -> None:
-        r = self.r
-        crossed = lambda every: self.step // every != prev // every or self.step >= r.steps
-        if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
-            tc = time.perf_counter()
-            self.feedback_session()
-            self._timed("feedback", tc)
-        if crossed(r.run.log_every):
-            row = self._row(info, (self.step - s0) / max(time.time() - t0, 1e-9))
-            self.log.write("metrics", row)
-            if bar is not None:
-                bar.set_postfix_str(_postfix(row))
-        if crossed(r.eval_every):
-            tc = time.perf_counter()
-            self.log.write("eval", {"step": self.step, **self.evaluate()})
-            self._timed("eval", tc)
-        if crossed(r.checkpoint_every):
-            tc = time.perf_counter()
-            self.ckpt.save(self.step, self.jax_state(), self.host_state())
-            self._timed("checkpoint", tc)
-
     def close(self) -> None:
-        self.log.close()
         if self._render_env is not None:
             self._render_env.close()
-        if self.labeller is not None and hasattr(self.labeller, "close"):
-            self.labeller.close()
+        super().close()
