@@ -6,6 +6,9 @@ contact with the floor) into MJX and compares the next observation and reward.
 
 from __future__ import annotations
 
+# before mujoco: importing varp_jax.envs picks a headless GL backend (mujoco fixes it on import)
+import varp_jax.envs  # isort: skip # noqa: F401
+
 import json
 from pathlib import Path
 

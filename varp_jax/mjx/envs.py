@@ -18,6 +18,10 @@ physics steps (walker: 10 = 0.025 s / 0.0025 s; cheetah: 1), and an episode is 1
   per-environment select, which would pay cheetah's 200 settling steps at every step).
 """
 
+# before mujoco: importing varp_jax.envs picks a headless GL backend (MuJoCo fixes it on import), so
+# the frames rendered on the host for a VLM labeller work however this module is first imported
+import varp_jax.envs  # isort: skip # noqa: F401
+
 import dataclasses
 import functools
 from typing import Any, NamedTuple
