@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -143,6 +145,28 @@ def test_pool_equals_sequential(task):
         np.testing.assert_allclose(np.stack(seq), np.stack(pool_obs)[:, i], rtol=0, atol=1e-6)
         np.testing.assert_allclose(rews, np.stack(pool_rew)[:, i], rtol=1e-6)
         e.close()
+
+
+def _maps_jaxlib(pid: int) -> bool:
+    with open(f"/proc/{pid}/maps") as f:
+        return "jaxlib" in f.read()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="needs /proc")
+def test_workers_without_rendering_do_not_load_jax():
+    """Env workers of a run that renders nothing (scripted teacher) never import JAX: ~170 MB of
+    host memory per worker, 16 workers on the GPU machine. Rendering loads it (the frame's Camera)."""
+    with EnvPool("cheetah", 2, seed=0, backend="process", num_workers=2, action_repeat=8) as pool:
+        pool.reset()
+        ended = []
+        for _ in range(pool.max_episode_steps):  # a whole episode ends (its record is built in the worker)
+            ended += pool.step(np.zeros((2, pool.act_dim), np.float32)).episodes
+        assert ended, "an episode should have ended"
+        assert not any(_maps_jaxlib(p.pid) for p in pool._procs)
+    import jax.numpy as jnp
+
+    jnp.zeros(1)
+    assert _maps_jaxlib(os.getpid())  # the check itself sees a loaded jaxlib
 
 
 def test_pool_autoreset_keeps_episode_record():

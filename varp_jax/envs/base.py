@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
-from varp_jax.camera import Camera, as_mjv_camera
 from varp_jax.envs._gl import ensure_gl
+
+if TYPE_CHECKING:  # imported where used: env workers that never render stay free of JAX (~170 MB each)
+    from varp_jax.camera import Camera
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,8 @@ class CameraSpec:
     def to_mjv(self, model: mujoco.MjModel, data: mujoco.MjData | None = None) -> mujoco.MjvCamera:
         """The ``MjvCamera`` for this spec at the state in ``data`` (needed for ``tracking``)."""
         if self.kind == "fixed":
+            from varp_jax.camera import as_mjv_camera
+
             return as_mjv_camera(model, self.name)
         if self.kind not in ("free", "tracking"):
             raise ValueError(f"camera kind must be fixed, free or tracking, got {self.kind!r}")
@@ -131,12 +135,16 @@ class Env(abc.ABC):
 
     # --- rendering ------------------------------------------------------------------------
     def _flip(self, spec: CameraSpec) -> bool:
+        from varp_jax.camera import Camera
+
         cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model, self.mj_data), 8, 8)
         return not cam.up_is_world_up()
 
     def camera(self, spec: CameraSpec | None = None, width: int | None = None,
                height: int | None = None) -> Camera:
         """The :class:`Camera` of the frame :meth:`render` returns now with the same arguments."""
+        from varp_jax.camera import Camera
+
         spec = spec or self.camera_spec
         w, h = width or self.width, height or self.height
         cam = Camera.from_mujoco(self.mj_model, self.mj_data, spec.to_mjv(self.mj_model, self.mj_data), w, h)
