@@ -451,6 +451,15 @@ def _update_many_seeds(states: sac.SACState, data: sac.ReplayData, keys: jax.Arr
     return jax.vmap(lambda st, d, k: sac.update_many_fn(st, d, k, cfg, num_steps))(states, data, keys)
 
 
+@jax.jit
+def _act_and_split(state: sac.SACState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``sac.act`` with the learner's key split inside the same device call: exactly what
+    ``key, k = split(key); act(state, obs, k)`` gives, in one dispatch instead of four (the split and
+    its two index ops cost about as much as the policy on a GPU at 16 envs)."""
+    key, k = jax.random.split(key)
+    return sac.act(state, obs, k), key
+
+
 @functools.partial(jax.jit, static_argnames=("deterministic",))
 def _act_seeds(states: sac.SACState, obs: jax.Array, keys: jax.Array, deterministic: bool = False):
     return jax.vmap(lambda st, o, k: sac.act(st, o, k, deterministic))(states, obs, keys)
@@ -475,7 +484,8 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
         return np.stack([L.rng.uniform(-1, 1, (r.num_envs, L.act_dim)).astype(np.float32) for L in learners])
     if len(learners) == 1:
         L = learners[0]
-        return np.asarray(sac.act(L.sac_state, jnp.asarray(obs[0]), L._split()))[None]
+        act, L.key = _act_and_split(L.sac_state, jnp.asarray(obs[0]), L.key)
+        return np.asarray(act)[None]
     states = _stack([L.sac_state for L in learners])
     keys = jnp.stack([L._split() for L in learners])
     return np.asarray(_act_seeds(states, jnp.asarray(obs), keys))
