@@ -39,3 +39,19 @@ def test_api_reference_builds_with_every_public_name_and_no_broken_links(tmp_pat
                 if not anchor.startswith(KNOWN_PRIVATE_TARGETS):
                     broken.append(f"{f.relative_to(out)} -> {href}")
     assert not broken, "broken links in the API reference:\n" + "\n".join(sorted(set(broken)))
+
+
+def test_readme_is_built_from_its_parts_and_its_local_links_resolve(tmp_path: Path) -> None:
+    """README.md is what docs/readme/build.sh makes of the section files, and every relative link
+    or image in it points to a file of the repository (the section files are written for the root)."""
+    readme = (REPO / "README.md").read_text()
+    work = tmp_path / "repo"
+    (work / "docs").mkdir(parents=True)
+    subprocess.run(["cp", "-r", str(REPO / "docs" / "readme"), str(work / "docs")], check=True)
+    subprocess.run(["bash", str(work / "docs" / "readme" / "build.sh")], check=True, capture_output=True)
+    assert (work / "README.md").read_text() == readme, "README.md is stale: run bash docs/readme/build.sh"
+    links = re.findall(r"\]\(([^)\s]+)\)", readme)
+    local = [u.split("#")[0] for u in links if not u.startswith(("http://", "https://", "#", "mailto:"))]
+    assert local, "expected the README to link local files (the sketch pictures)"
+    missing = [u for u in local if not (REPO / u).exists()]
+    assert not missing, f"README links to files that do not exist: {missing}"
