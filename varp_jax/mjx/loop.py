@@ -71,10 +71,10 @@ class Carry(NamedTuple):
     last_return: jax.Array  # [B] true return of each env's last finished episode
 
 
-def _ring_data(ring: Ring, use_true: bool) -> sac.ReplayData:
+def _ring_data(ring: Ring, use_true: bool | jax.Array) -> sac.ReplayData:
     flat = lambda x: x.reshape(-1, *x.shape[2:])
     b = ring.obs.shape[1]
-    rew = ring.true_reward if use_true else ring.reward
+    rew = jnp.where(use_true, ring.true_reward, ring.reward)
     return sac.ReplayData(
         obs=flat(ring.obs),
         act=flat(ring.act),
@@ -172,11 +172,9 @@ def _entropy_relabel(ring: Ring, key: jax.Array) -> Ring:
     return ring._replace(reward=ent.reshape(ring.reward.shape))
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("task", "k_steps", "n_updates", "seed_steps", "phase", "cfg", "predict"),
-    donate_argnums=(1,),
-)
+PHASES = ("true", "learned", "entropy")  # which reward the SAC updates of a chunk learn from
+
+
 def run_chunks(
     task: MJXTask,
     carry: Carry,
@@ -191,16 +189,41 @@ def run_chunks(
 ) -> tuple[Carry, sac.SACMetrics]:
     """``n_chunks`` (a traced count: one compilation for every count) chunks of ``k_steps`` batched env
     steps + ``n_updates`` SAC updates (see the module doc). ``phase``: ``"true"`` (SAC on the true
-    reward), ``"learned"`` or ``"entropy"``. ``predict``: the reward model's function of
-    ``(params, obs, act)`` (hashable; ``None`` skips the prediction, for SAC on the true reward).
-    Returns the metrics of the last chunk."""
+    reward), ``"learned"`` or ``"entropy"``; it is passed to the device as a number, so a preference
+    run's unsupervised and learned phases share one compilation. ``predict``: the reward model's
+    function of ``(params, obs, act)`` (hashable; ``None`` skips the prediction, for SAC on the true
+    reward). Returns the metrics of the last chunk."""
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    return _run_chunks(task, carry, n_chunks, jnp.asarray(PHASES.index(phase), jnp.int32), k_steps=k_steps,
+                       n_updates=n_updates, seed_steps=seed_steps, cfg=cfg, predict=predict)
 
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("task", "k_steps", "n_updates", "seed_steps", "cfg", "predict"),
+    donate_argnums=(1,),
+)
+def _run_chunks(
+    task: MJXTask,
+    carry: Carry,
+    n_chunks: jax.Array,
+    phase_id: jax.Array,
+    *,
+    k_steps: int,
+    n_updates: int,
+    seed_steps: int,
+    cfg: sac.SACConfig,
+    predict: Any,
+) -> tuple[Carry, sac.SACMetrics]:
     def chunk(_, cm):
         c, _m = cm
         c = jax.lax.fori_loop(0, k_steps, lambda _, x: _env_step(task, x, seed_steps, predict), c)
         key, k_ent, k_upd = jax.random.split(c.key, 3)
-        ring = _entropy_relabel(c.ring, k_ent) if phase == "entropy" else c.ring
-        data = _ring_data(ring, phase == "true")
+        ring = c.ring._replace(reward=jax.lax.cond(phase_id == PHASES.index("entropy"),
+                                                   lambda: _entropy_relabel(c.ring, k_ent).reward,
+                                                   lambda: c.ring.reward))
+        data = _ring_data(ring, phase_id == PHASES.index("true"))
 
         def update(s):
             return sac.update_many_fn(s, data, k_upd, cfg, n_updates)
