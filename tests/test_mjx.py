@@ -21,6 +21,7 @@ import pytest
 from experiments import run as run_cli
 from varp_jax.config import RunConfig
 from varp_jax.envs.dmc_env import DMCEnv
+from varp_jax.mjx import loop as mjx_loop
 from varp_jax.mjx.envs import make_mjx_task, set_state
 
 OBS_TOL = 1e-3  # float32 MJX vs float64 MuJoCo after one control step (measured: ~1.2e-5)
@@ -145,6 +146,7 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     """A preference run on the jitted loop: feedback sessions happen, the learned reward is trained,
     metrics/eval/checkpoints land in the usual run directory, and --resume continues it."""
     out = tmp_path / "run"
+    compiled = mjx_loop._run_chunks._cache_size()
     run_cli.main(_cfg(out, steps=4000))
     assert "backend: MJX" in capsys.readouterr().out
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -163,3 +165,5 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     assert evals[-1]["step"] == 8000 and np.isfinite(evals[-1]["eval_return"])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 8000
+    # the entropy and learned-reward phases, and the resumed run, use one compiled loop
+    assert mjx_loop._run_chunks._cache_size() - compiled <= 1

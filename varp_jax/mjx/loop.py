@@ -318,6 +318,7 @@ class MJXTrainer(Trainer):
         self._predict_static = _PREDICT if net is None else Partial(rm.predict, net=net)
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
         self.m_eps = min(r.num_envs, 64)
+        self._device = jax.devices()[0]
         self.carry = init_carry(
             self.task,
             k3,
@@ -437,6 +438,9 @@ class MJXTrainer(Trainer):
                 gap = min(gap, r.seed_steps + r.unsup_steps - self.step)
             n = max(1, min(left_ep, -(-gap // per_chunk), -(-(r.steps - self.step) // per_chunk)))
             tc = time.perf_counter()
+            # every leaf committed to the device: a carry mixing committed leaves (restored, or set by
+            # the host between calls) with uncommitted ones is a new signature to jit and recompiles
+            self.carry = jax.device_put(self.carry, self._device)
             self.carry, m = run_chunks(
                 self.task,
                 self.carry,
