@@ -127,7 +127,8 @@ class ReplayBuffer:
         """
         dev = self._sync()
         fn = reward_fn if isinstance(reward_fn, Partial) else Partial(reward_fn)
-        chunk = min(chunk_size, max(self._size, 1))
+        # power-of-two chunks while the buffer fills: log2 compilations, not one per feedback session
+        chunk = min(chunk_size, _bucket(max(self._size, 1)))
         size = jnp.asarray(self._size, jnp.int32)
         reward = dev["learned_reward"]
         for start in range(0, self._size, chunk):
