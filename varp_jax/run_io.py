@@ -63,17 +63,20 @@ class Checkpointer:
         return final
 
     def restore(self, like_jax_state: Any) -> tuple[Any, dict[str, Any]]:
-        """``(jax_state, host_state)`` of the latest checkpoint; ``like_jax_state`` gives the structure."""
+        """``(jax_state, host_state)`` of the latest checkpoint; ``like_jax_state`` gives the structure:
+        a pytree, or a function of the host state returning one (when the structure depends on what
+        was saved, e.g. a buffer's capacity)."""
         import jax
         import orbax.checkpoint as ocp
 
         path = self.latest()
         if path is None:
             raise FileNotFoundError(f"no checkpoint under {self.root}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like_jax_state)
-        jax_state = ocp.StandardCheckpointer().restore((path / "jax").absolute(), abstract)
         with open(path / "host.pkl", "rb") as f:
             host = pickle.load(f)
+        like = like_jax_state(host) if callable(like_jax_state) else like_jax_state
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        jax_state = ocp.StandardCheckpointer().restore((path / "jax").absolute(), abstract)
         return jax_state, host
 
 

@@ -356,11 +356,15 @@ class Trainer:
         if self.labeller is not None and hasattr(self.labeller, "close"):
             self.labeller.close()
 
+    def _restore_like(self, host: dict[str, Any]) -> dict[str, Any]:
+        """The structure of :meth:`jax_state` that the checkpoint with ``host`` state restores into."""
+        return self.jax_state()
+
     def maybe_resume(self) -> None:
         if not self.r.run.resume:
             return
         if self.ckpt.latest() is not None:
-            self.load(*self.ckpt.restore(self.jax_state()))
+            self.load(*self.ckpt.restore(self._restore_like))
             print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
         else:
             print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
@@ -455,7 +459,7 @@ def _update_many_seeds(states: sac.SACState, data: sac.ReplayData, keys: jax.Arr
 def _act_and_split(state: sac.SACState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``sac.act`` with the learner's key split inside the same device call: exactly what
     ``key, k = split(key); act(state, obs, k)`` gives, in one dispatch instead of four (the split and
-    its two index ops cost about as much as the policy on a GPU at 16 envs)."""
+    its two index ops: ~76 of ~410 us per policy call at 16 envs on the 2-core CPU)."""
     key, k = jax.random.split(key)
     return sac.act(state, obs, k), key
 

@@ -347,21 +347,16 @@ class MJXTrainer(Trainer):
         env = {"qpos": c.env.data.qpos, "qvel": c.env.data.qvel, "t": c.env.t}
         return {"carry": c._replace(env=env), "reward": self.reward_state, "key": self.key}
 
-    def maybe_resume(self) -> None:
-        """As the CPU trainer; the ring keeps the capacity it was created with (``--steps`` may grow)."""
-        latest = self.ckpt.latest() if self.r.run.resume else None
-        if latest is not None:
-            import pickle
-
-            with open(latest / "host.pkl", "rb") as f:
-                cap = int(pickle.load(f).get("capacity", self.capacity))
-            if cap != self.capacity:
-                self.capacity = cap
-                c = self.carry
-                self.carry = init_carry(
-                    self.task, self.key, self.r.num_envs, cap, self.m_eps, c.sac, c.reward_params
-                )
-        super().maybe_resume()
+    def _restore_like(self, host: dict[str, Any]) -> dict[str, Any]:
+        """The ring keeps the capacity it was created with (``--steps`` may grow on ``--resume``)."""
+        cap = int(host.get("capacity", self.capacity))
+        if cap != self.capacity:
+            self.capacity = cap
+            c = self.carry
+            self.carry = init_carry(
+                self.task, self.key, self.r.num_envs, cap, self.m_eps, c.sac, c.reward_params
+            )
+        return self.jax_state()
 
     def host_state(self) -> dict[str, Any]:
         return {**self._host_side_state(), "capacity": self.capacity}
