@@ -1,4 +1,6 @@
-"""Reward-model throughput: VARP updates/s and relabel-style ``predict`` throughput.
+"""Reward-model throughput: VARP updates/s, relabel-style ``predict`` throughput, and what one
+feedback session costs to hand the preference buffer to ``reward_model.train`` (time and peak host
+memory, the whole buffer padded and uploaded vs the incremental device copy).
 
 ``python -m benchmarks.bench_reward [--full]``. Default sizes are small (CPU friendly); ``--full``
 uses the B-Pref preset net (3 x 256) at 1M-transition relabels. Prints a table and writes JSON.
@@ -9,6 +11,9 @@ length normalisation. Never asserts a time.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+import resource
+import time
 from functools import partial
 
 import jax
@@ -63,6 +68,60 @@ def bench_predict(cfg: rm.RewardConfig, sizes, repeats: int) -> list[dict]:
     return rows
 
 
+def _session_child(path: str, n_pairs: int, t: int, sessions: int, q: mp.Queue) -> None:
+    """In a fresh process: fill a buffer with ``n_pairs`` soccer-sized pairs, then run ``sessions``
+    feedback sessions (50 new pairs each) that hand the buffer to ``rm.train`` with 0 epochs, so only
+    the data movement is timed. Reports ms/session (after two warm-up sessions) and the peak RSS growth
+    over the filled buffer (including the warm-up sessions: compiles and the first upload)."""
+    from varp_jax.preferences import PreferenceBuffer
+
+    obs, act, add = 39, 4, 50
+    rng = np.random.default_rng(0)
+    buf = PreferenceBuffer(10_000)  # soccer's max_feedback; the sizes below never cross a power of 2
+    pairs = lambda m: [rng.normal(size=(m, t, d)).astype(np.float32) for d in (obs, act, obs, act)]
+    for i in range(0, n_pairs, 500):
+        buf.add(*pairs(min(500, n_pairs - i)), rng.integers(0, 2, min(500, n_pairs - i)))
+    cfg = rm.RewardConfig(hidden=(8,))
+    state = rm.init(jax.random.key(0), obs, act, cfg)
+
+    def session():
+        if path == "whole buffer":
+            out, _ = rm.train(state, buf.arrays(), None, jax.random.key(0), cfg, epochs=0)
+        else:
+            dev, n = buf.device_arrays()
+            out, _ = rm.train(state, dev, None, jax.random.key(0), cfg, epochs=0, n_valid=n)
+        jax.block_until_ready(out.params)
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # the filled buffer
+    session()  # compile, first upload
+    buf.add(*pairs(add), rng.integers(0, 2, add))
+    session()  # compile the scatter of a session's new rows
+    times = []
+    for _ in range(sessions):
+        buf.add(*pairs(add), rng.integers(0, 2, add))
+        t0 = time.perf_counter()
+        session()
+        times.append(time.perf_counter() - t0)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    buffer_mb = sum(v[: len(buf)].nbytes for v in buf.data.values()) / 2**20
+    q.put({"what": f"session hand-off ({path})", "pairs": n_pairs, "T": t,
+           "ms_per_session": 1e3 * float(np.median(times)), "buffer_MB": buffer_mb,
+           "peak_rss_growth_MB": (peak - rss0) / 1024})
+
+
+def bench_sessions(sizes, t: int = 500, sessions: int = 3) -> list[dict]:
+    """Each path in its own process (``ru_maxrss`` is a high-water mark)."""
+    rows, ctx = [], mp.get_context("spawn")
+    for n in sizes:
+        for path in ("whole buffer", "incremental device copy"):
+            q = ctx.Queue()
+            p = ctx.Process(target=_session_child, args=(path, n, t, sessions, q))
+            p.start()
+            rows.append(q.get())
+            p.join()
+    return rows
+
+
 def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> list[dict]:
     """L_VLM and its gradient norm at init (one member) vs segment length, plain vs normalised."""
     rows, rng = [], np.random.default_rng(2)
@@ -93,9 +152,11 @@ def main() -> None:
     rows = bench_updates(cfg, (50, 500), repeats=2) + bench_predict(cfg, sizes, repeats=2)
     print_table(rows, f"reward model, ensemble {cfg.ensemble_size}, hidden {cfg.hidden}, "
                       f"{jax.default_backend()}")
+    sessions = bench_sessions((2500, 9000) if args.full else (300,), t=500 if args.full else 50)
+    print_table(sessions, "feedback session: handing the preference buffer to train (0 epochs)")
     scale = scale_study(preset)
     print_table(scale, "L_VLM scale at init vs segment length (preset net)")
-    write_json("bench_reward" + ("_full" if args.full else ""), rows, scale_study=scale,
+    write_json("bench_reward" + ("_full" if args.full else ""), rows, scale_study=scale, sessions=sessions,
                config={"hidden": cfg.hidden, "ensemble": cfg.ensemble_size, "batch": cfg.batch_size})
 
 

@@ -148,3 +148,64 @@ def test_sample_pairs_never_pairs_an_episode_with_itself():
     pairs = store.sample_pairs(200, None, np.random.default_rng(0))
     assert np.all(pairs.a["ep"] != pairs.b["ep"])
     assert set(pairs.a["ep"]) == {0, 1}
+
+
+def test_device_arrays_track_the_host_ring_incrementally():
+    """The device copy equals the host pairs padded to a power of two after every add (growth,
+    partial sessions with discarded labels, ring wrap-around, reload), and training on it gives
+    exactly what training on the host arrays gives."""
+    import jax
+
+    from varp_jax import reward_model as rm
+
+    buf = PreferenceBuffer(6)
+    with pytest.raises(ValueError, match="empty"):
+        buf.device_arrays()
+    rng = np.random.default_rng(3)
+
+    def check():
+        dev, n = buf.device_arrays()
+        host = buf.arrays()
+        assert n == len(buf) and dev.label.shape[0] == 1 << (n - 1).bit_length()
+        for got, want in zip(dev, host, strict=True):
+            got = np.asarray(got)
+            np.testing.assert_array_equal(got[:n], want)
+            assert not np.any(got[n:])  # padding rows stay zero (weight 0)
+        return dev, n
+
+    sizes = [(1, [0]), (2, [1, -1]), (3, [0, 0.5, 1]), (3, [-1, 1, 0])]  # 1, 2, 5, 7 -> wraps at 6
+    for i, (m, lab) in enumerate(sizes):
+        buf.add(*_pairs(m, seed=10 + i), np.array(lab, np.float32),
+                true_return_a=rng.normal(size=m), true_return_b=rng.normal(size=m))
+        dev, n = check()
+    assert buf.full and buf.index == 1
+    dev, n = check()  # no new pairs: the same device copy, nothing uploaded
+    assert dev is buf.device_arrays()[0]
+
+    cfg = rm.RewardConfig(hidden=(8,), batch_size=4)
+    state = rm.init(jax.random.key(0), 3, 2, cfg)
+    a, _ = rm.train(state, buf.arrays(), None, jax.random.key(1), cfg, epochs=3)
+    b, _ = rm.train(state, dev, None, jax.random.key(1), cfg, epochs=3, n_valid=n)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="n_valid"):
+        rm.train(state, dev, None, jax.random.key(1), cfg, n_valid=dev.label.shape[0] + 1)
+
+    saved = buf.state_dict()
+    assert saved["data"]["obs_a"].shape[0] == len(buf)  # rows, not the whole ring
+    other = PreferenceBuffer(1)
+    other.load_state_dict(saved)
+    other.add(*_pairs(1, seed=99), np.array([1.0]))
+    buf.add(*_pairs(1, seed=99), np.array([1.0]))
+    np.testing.assert_array_equal(np.asarray(other.device_arrays()[0].obs_a),
+                                  np.asarray(buf.device_arrays()[0].obs_a))
+
+
+def test_state_dict_of_a_partly_filled_ring_loads_at_full_capacity():
+    buf = PreferenceBuffer(8)
+    buf.add(*_pairs(3), np.zeros(3))
+    other = PreferenceBuffer(1)
+    other.load_state_dict(buf.state_dict())
+    assert other.data["obs_a"].shape[0] == 8 and len(other) == 3
+    other.add(*_pairs(6, seed=2), np.ones(6))  # wraps inside the restored capacity
+    assert len(other) == 8 and other.index == 1

@@ -7,8 +7,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Literal
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
@@ -17,15 +20,38 @@ from varp_jax.reward_model import PrefBatch, Segments
 _PAIR_KEYS = ("obs_a", "act_a", "mask_a", "obs_b", "act_b", "mask_b")
 
 
+_BATCH_KEYS = (*_PAIR_KEYS, "label")
+
+
+def _pow2(n: int) -> int:
+    return max(1 << (int(n) - 1).bit_length(), 1)
+
+
+@partial(jax.jit, donate_argnums=0)
+def _scatter_rows(dev: PrefBatch, idx: jax.Array, rows: PrefBatch) -> PrefBatch:
+    return jax.tree.map(lambda x, r: x.at[idx].set(r), dev, rows)
+
+
+@partial(jax.jit, static_argnums=0)
+def _padded(size: int, rows: jax.Array) -> jax.Array:
+    return jnp.zeros((size, *rows.shape[1:]), rows.dtype).at[: rows.shape[0]].set(rows)
+
+
 class PreferenceBuffer:
     """FIFO ring of labelled pairs ``[capacity, T, ...]`` (numpy). ``T`` is fixed at the first ``add``
-    (shorter segments are zero-padded with mask 0). True returns are kept for metrics only."""
+    (shorter segments are zero-padded with mask 0). True returns are kept for metrics only.
+
+    :meth:`device_arrays` keeps a padded copy on the accelerator for ``reward_model.train`` and
+    uploads only the pairs added since the last call, so a feedback session moves its ~50 new pairs
+    to the device instead of padding and uploading the whole buffer (10k pairs of 500 steps: 1.7 GB)."""
 
     def __init__(self, capacity: int):
         self.capacity = int(capacity)
         self.data: dict[str, np.ndarray] = {}
         self.labeller: np.ndarray = np.empty(self.capacity, dtype=object)
         self.index, self.full = 0, False
+        self._dev: PrefBatch | None = None  # [pow2 >= len, T, ...] on the device
+        self._dirty: list[int] = []  # ring slots written since the device copy was last synced
 
     def __len__(self) -> int:
         return self.capacity if self.full else self.index
@@ -60,6 +86,7 @@ class PreferenceBuffer:
             for k, v in cols.items():
                 self.data[k][self.index] = v[j]
             self.labeller[self.index] = labeller
+            self._dirty.append(self.index)
             self.index = (self.index + 1) % self.capacity
             self.full = self.full or self.index == 0
         return m
@@ -73,19 +100,50 @@ class PreferenceBuffer:
         return PrefBatch(d["obs_a"], d["act_a"], d["mask_a"], d["obs_b"], d["act_b"], d["mask_b"],
                          d["label"], np.ones(n, np.float32))
 
+    def device_arrays(self) -> tuple[PrefBatch, int]:
+        """``(pairs, n)``: the stored pairs on the device, padded to a power of two (rows past ``n``
+        are padding), for ``reward_model.train(..., n_valid=n)``. The device copy is rebuilt from
+        the host only when the buffer outgrows its power of two (log2(capacity) times in a run);
+        otherwise only the pairs written since the last call are uploaded and scattered into it."""
+        n = len(self)
+        if n == 0:
+            raise ValueError("the preference buffer is empty")
+        size = _pow2(n)  # as reward_model.train pads host arrays: the same run, bit for bit
+        if self._dev is None or self._dev.label.shape[0] != size:
+            self._dev = None  # free the old copy before the new one is made
+            # column by column, padded on the device: no padded copy of the buffer on the host
+            cols = [_padded(size, self.data[k][:n]) for k in _BATCH_KEYS]
+            self._dev = PrefBatch(*cols, (jnp.arange(size) < n).astype(jnp.float32))
+        elif self._dirty:
+            slots = np.unique(np.asarray(self._dirty, np.int64))
+            k = _pow2(len(slots))  # bucketed so the scatter compiles log2 times, not per session
+            slots = np.concatenate([slots, np.full(k - len(slots), slots[-1])])
+            rows = PrefBatch(*(self.data[c][slots] for c in _BATCH_KEYS), np.ones(k, np.float32))
+            self._dev = _scatter_rows(self._dev, jnp.asarray(slots), rows)
+        self._dirty = []
+        return self._dev, n
+
     def true_returns(self) -> tuple[np.ndarray, np.ndarray]:
         """``([N], [N])`` true returns of a and b (metrics only; never for training)."""
         n = len(self)
         return self.data["true_return_a"][:n], self.data["true_return_b"][:n]
 
     def state_dict(self) -> dict:
+        """A copy of the stored rows only (``len(self)``, not ``capacity``: copying the whole ring
+        would make its untouched pages resident, 1.7 GB for 10k pairs of 500 steps)."""
+        n = len(self)
         return {"capacity": self.capacity, "index": self.index, "full": self.full,
-                "data": {k: v.copy() for k, v in self.data.items()}, "labeller": self.labeller.copy()}
+                "data": {k: v[:n].copy() for k, v in self.data.items()}, "labeller": self.labeller.copy()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.capacity, self.index, self.full = int(sd["capacity"]), int(sd["index"]), bool(sd["full"])
-        self.data = {k: np.array(v) for k, v in sd["data"].items()}
+        self.data = {}
+        for k, v in sd["data"].items():  # rows as saved; older checkpoints saved the whole ring
+            v = np.asarray(v, np.float32)
+            self.data[k] = np.zeros((self.capacity, *v.shape[1:]), np.float32)
+            self.data[k][: len(v)] = v[: self.capacity]
         self.labeller = np.array(sd["labeller"], dtype=object)
+        self._dev, self._dirty = None, []
 
 
 @dataclass

@@ -254,19 +254,29 @@ def _train(state: RewardState, prefs: PrefBatch, n_valid: jax.Array, policy: Seg
 
 
 def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Segments | None,
-          key: jax.Array, cfg: RewardConfig, epochs: int | None = None) -> tuple[RewardState, dict]:
+          key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None
+          ) -> tuple[RewardState, dict]:
     """B-Pref ``train_reward`` epochs in ONE device call: ``while`` over epochs (stops early when the
     training accuracy exceeds ``cfg.early_stop_acc``) of a ``scan`` over minibatches of
     ``cfg.batch_size`` pairs, each member on its own permutation of the buffer; each minibatch also
     draws ``cfg.agent_num_segments`` policy segments per member for L_agent (``None``: no agent term).
-    The buffer is padded to a power of two (weight 0) so recompiles happen only log2(N) times.
+
+    ``n_valid=None``: ``pref_buffer_arrays`` holds exactly the labelled pairs (host or device); they
+    are padded to a power of two (weight 0) so recompiles happen only log2(N) times. ``n_valid=n``:
+    the arrays are already padded (their first ``n`` rows are the pairs), as
+    :meth:`varp_jax.preferences.PreferenceBuffer.device_arrays` gives them; nothing is copied.
     Returns the new state and ``{"epochs", "train_acc", "loss"}`` (last epoch)."""
-    n = int(np.shape(pref_buffer_arrays.label)[0])
+    n = int(np.shape(pref_buffer_arrays.label)[0]) if n_valid is None else int(n_valid)
     if n == 0:
         return state, {"epochs": 0, "train_acc": float("nan"), "loss": float("nan")}
-    n_pad = max(1 << (n - 1).bit_length(), 1)
-    pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]), np.float32)])
-    prefs = PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays))
+    if n_valid is None:
+        n_pad = max(1 << (n - 1).bit_length(), 1)
+        pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]), np.float32)])
+        prefs = PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays))
+    else:
+        if not 0 < n <= np.shape(pref_buffer_arrays.label)[0]:
+            raise ValueError(f"n_valid={n} outside 1..{np.shape(pref_buffer_arrays.label)[0]} rows")
+        prefs = PrefBatch(*(jnp.asarray(x) for x in pref_buffer_arrays))
     if policy_segments is not None:
         policy_segments = Segments(*(jnp.asarray(x) for x in policy_segments))
     epochs = cfg.epochs if epochs is None else epochs

@@ -278,8 +278,9 @@ class Trainer:
         if r.lam > 0:
             policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
         if len(self.prefs) > 0:
-            self.reward_state, info = rm.train(self.reward_state, self.prefs.arrays(), policy, self._split(),
-                                               r.reward, epochs=r.reward_epochs)
+            pairs_dev, n_pairs = self.prefs.device_arrays()
+            self.reward_state, info = rm.train(self.reward_state, pairs_dev, policy, self._split(),
+                                               r.reward, epochs=r.reward_epochs, n_valid=n_pairs)
             if not np.isfinite(float(info["loss"])):
                 raise NonFiniteError(f"reward-model loss is {info['loss']} at step {self.step}")
             self.last_reward_info = {k: float(v) for k, v in info.items()}
