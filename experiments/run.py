@@ -83,6 +83,10 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "
               f"[--vlm-model gpt-4o --vlm-base-url URL])")
     print("run directory: " + ", ".join(q.out for q in rs))
+    from varp_jax.run_io import enable_compile_cache
+
+    cache = enable_compile_cache(cfg.compile_cache)
+    print(f"compilation cache: {cache}" if cache else "compilation cache: off")
     for q in rs:
         out = Path(q.out)
         out.mkdir(parents=True, exist_ok=True)

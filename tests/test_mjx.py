@@ -137,6 +137,7 @@ def _cfg(out: Path, **kw) -> RunConfig:
         eval_episodes=2,
         log_every=2000,
         progress=False,
+        compile_cache="",
     )
     base.update(kw)
     return RunConfig(**base)

@@ -47,7 +47,7 @@ def test_seeds_flag_writes_one_run_per_seed(tmp_path):
 
     out = tmp_path / "ms"
     cfg = RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="3,4", out=str(out),
-                    progress=False, eval_episodes=1, checkpoint_every=2000, eval_every=2000)
+                    progress=False, eval_episodes=1, checkpoint_every=2000, eval_every=2000, compile_cache="")
     summaries = main(cfg)
     assert len(summaries) == 2
     for s in (3, 4):
@@ -119,7 +119,7 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
         f"out = {str(tmp_path / 'sh')!r}\n"
         "main(RunConfig(task='cheetah', method='sac', small=True, steps=1000, seeds='0,1,2,3', out=out,\n"
         "               progress=False, eval_episodes=1, eval_every=1000, checkpoint_every=1000,\n"
-        "               num_envs=1))\n"
+        "               num_envs=1, compile_cache=''))\n"
         "assert seen and set(seen) == {4}, seen\n"
         "print('OK', len(seen))\n"
     )

@@ -34,7 +34,8 @@ PREF_METHODS = ("varp", "rlvlmf", "vlm-score", "pebble")
 
 def small_cfg(out: Path, method: str = "pebble", **kw: Any) -> RunConfig:
     base: dict[str, Any] = dict(task="cheetah", method=method, labeller="scripted", small=True, steps=STEPS,
-                                out=str(out), eval_episodes=1, log_every=500, progress=False)
+                                out=str(out), eval_episodes=1, log_every=500, progress=False,
+                                compile_cache="")  # hermetic: no compiled programs shared via disk
     if method == "sac":
         base["labeller"] = "auto"
     base.update(kw)
@@ -329,3 +330,27 @@ def test_cli_exit_codes_and_help() -> None:
         assert flag in h.stdout
     text = " ".join(h.stdout.split())
     assert "Weight of the agent term" in text and "Continue the run in --out" in text
+
+
+def test_compile_cache_is_reused_by_the_next_run(tmp_path: Path) -> None:
+    """A second run (another process) loads the compiled programs the first one stored."""
+    cache = tmp_path / "cache"
+    args = [sys.executable, "-m", "experiments.run", "--task", "cheetah", "--method", "sac", "--small",
+            "--steps", "1000", "--eval-episodes", "1", "--no-progress", "--compile-cache", str(cache)]
+    env = _env_no_key()
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    first = subprocess.run([*args, "--out", str(tmp_path / "a")], cwd=REPO, env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert f"compilation cache: {cache}" in first.stdout
+    stored = sorted(p.name for p in cache.iterdir())
+    assert any(name.startswith("jit_update_many") for name in stored), stored
+    env["JAX_DEBUG_LOG_MODULES"] = "jax._src.compiler"  # logs each persistent-cache hit
+    second = subprocess.run([*args, "--out", str(tmp_path / "b")], cwd=REPO, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "Persistent compilation cache hit for 'jit_update_many'" in second.stdout + second.stderr
+    off = subprocess.run([*args[:-2], "--compile-cache", "", "--out", str(tmp_path / "c"), "--steps", "300"],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert off.returncode == 0 and "compilation cache: off" in off.stdout, off.stderr[-2000:]
+    assert "Persistent compilation cache hit" not in off.stdout + off.stderr

@@ -73,6 +73,10 @@ class RunConfig:
     """Steps between metrics.jsonl rows."""
     small: bool = False
     """Tiny networks and batches (for smoke tests on a CPU), same loop."""
+    compile_cache: str = "runs/jax_cache"
+    """Directory of JAX's persistent compilation cache: later runs and --resume reuse compiled
+    programs instead of compiling them again. "" turns it off; JAX_COMPILATION_CACHE_DIR, when set,
+    takes precedence."""
     image_size: int = 224
     """Width and height of the frames rendered for the labeller."""
     vlm_model: str = "gpt-4o"

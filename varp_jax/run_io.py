@@ -21,6 +21,24 @@ from typing import Any
 import numpy as np
 
 
+def enable_compile_cache(path: str | os.PathLike | None) -> str | None:
+    """Turn on JAX's persistent compilation cache in ``path`` (created if needed) and return the
+    directory in use. ``JAX_COMPILATION_CACHE_DIR``, when set, wins (JAX reads it itself); an empty
+    ``path`` leaves the cache off. Programs that compile in under a second are not stored (JAX's
+    default threshold)."""
+    env = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if env:
+        return env
+    if not path:
+        return None
+    import jax
+
+    p = Path(path).expanduser().absolute()
+    p.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(p))
+    return str(p)
+
+
 class NonFiniteError(RuntimeError):
     """A loss became NaN or inf; the run stops and the last good checkpoint stays intact."""
 
