@@ -2,19 +2,24 @@
 
 ``python -m benchmarks.bench_sac`` (tiny nets, < 1 min on 2 CPU cores) or ``--full`` (MetaWorld
 3x256 / batch 512, obs 39, act 4 and DMC walker 2x1024 / batch 1024, obs 24, act 6; K = 1, 10, 100,
-1000). ``--ks`` overrides the K list. Prints a table and writes ``runs/benchmarks/bench_sac.json``.
+1000). ``--ks`` overrides the K list. Also times what ``--seeds`` runs per fused call and per policy
+call for 1 and 5 seeds (one device: each seed samples from its own buffer; the policy of all seeds in
+one dispatch). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks.common import print_table, timeit, write_json
 from varp_jax import sac
+from varp_jax.train import _act_and_split, _act_and_split_seeds, _update_seeds
 
 
 def _data(key: jax.Array, obs_dim: int, act_dim: int, capacity: int) -> sac.ReplayData:
@@ -58,6 +63,50 @@ def bench_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, ks:
     return rows
 
 
+def _seed_row(cfg: sac.SACConfig, obs_dim: int, act_dim: int, n: int, k: int, capacity: int,
+              num_envs: int, repeats: int) -> dict:
+    datas = [_data(jax.random.key(10 + i), obs_dim, act_dim, capacity) for i in range(n)]
+    holder = {"states": [sac.init(jax.random.key(i), obs_dim, act_dim, cfg) for i in range(n)]}
+    keys = jax.random.split(jax.random.key(3), n)
+
+    def fused() -> None:
+        if n == 1:
+            s, _ = sac.update_many(holder["states"][0], datas[0], keys[0], cfg, num_steps=k)
+            holder["states"] = [jax.block_until_ready(s)]
+        else:
+            out, _ = _update_seeds(holder["states"], datas, keys, cfg, k)
+            holder["states"] = jax.block_until_ready(out)
+
+    t_fused = timeit(fused, repeats=repeats)
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(n, num_envs, obs_dim)), jnp.float32)
+    st, kl = holder["states"], list(keys)
+
+    def policy() -> None:
+        if n == 1:
+            np.asarray(_act_and_split(st[0], obs[0], kl[0])[0])
+        else:
+            np.asarray(_act_and_split_seeds([x.actor_params for x in st], obs, kl, st[0].actor_spec)[0])
+
+    policy()
+    reps = 100
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        policy()
+    return {"seeds": n, "K": k, "capacity": capacity, "ms_per_fused_call": 1e3 * t_fused,
+            "us_per_policy_call": 1e6 * (time.perf_counter() - t0) / reps}
+
+
+def bench_seeds(cfg: sac.SACConfig, obs_dim: int, act_dim: int, seeds: list[int], k: int, capacity: int,
+                num_envs: int = 16, repeats: int = 2) -> list[dict]:
+    """ms per fused call of ``k`` updates and µs per policy call of ``num_envs`` envs, for S seeds,
+    the way ``--seeds`` runs them on one device (S = 1: the single-seed path)."""
+    rows = [_seed_row(cfg, obs_dim, act_dim, n, k, capacity, num_envs, repeats) for n in seeds]
+    for r in rows:
+        r["fused_vs_1_seed"] = r["ms_per_fused_call"] / rows[0]["ms_per_fused_call"]
+        r["policy_vs_1_seed"] = r["us_per_policy_call"] / rows[0]["us_per_policy_call"]
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--full", action="store_true", help="real network/batch sizes, K up to 1000")
@@ -78,7 +127,11 @@ def main() -> None:
             continue
         rows += bench_setting(name, cfg, o, a, ks, repeats)
         print_table(rows, "SAC updates/s (best of repeats, after warm-up)")
-    write_json("bench_sac", rows, full=args.full)
+    name, (cfg, o, a) = next(iter(settings.items()))
+    seeds = bench_seeds(cfg, o, a, [1, 5], k=100 if args.full else 10,
+                        capacity=1_000_000 if args.full else 10_000)
+    print_table(seeds, f"--seeds on one device ({name} sizes, 16 envs per seed)")
+    write_json("bench_sac", rows, full=args.full, seeds=seeds)
 
 
 if __name__ == "__main__":

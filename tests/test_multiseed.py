@@ -129,3 +129,44 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
     assert "OK" in res.stdout
     for s in range(4):
         assert (tmp_path / "sh" / f"s{s}" / "summary.json").exists()
+
+
+def test_update_seeds_from_own_buffers_equals_per_seed_updates():
+    """The single-device path: each seed samples from its own buffer (sizes differ), no stacking."""
+    from varp_jax.train import _update_seeds
+
+    cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
+    keys = jax.random.split(jax.random.PRNGKey(2), 9)
+    states = [sac.init(keys[i], 5, 2, cfg) for i in range(3)]
+    datas = [_data(keys[3 + i], n=n) for i, n in enumerate((256, 100, 300))]
+    upd = [keys[6], keys[7], keys[8]]
+    singles = [sac.update_many(jax.tree.map(jnp.copy, st), dt, k, cfg, 6)
+               for st, dt, k in zip(states, datas, upd, strict=True)]
+    out, m = _update_seeds([jax.tree.map(jnp.copy, st) for st in states], datas, jnp.stack(upd), cfg, 6)
+    assert len(out) == 3 and m.critic_loss.shape == (3,)
+    for (st2, m1), sv, mv in zip(singles, out, _unstack(m, 3), strict=True):
+        for x, y in zip(jax.tree.leaves(st2), jax.tree.leaves(sv), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(float(m1.critic_loss), float(mv.critic_loss), rtol=2e-4)
+    # seed 1 samples rows < 100 of its own buffer: poisoning the rows above changes nothing
+    bad = datas[1]._replace(obs=datas[1].obs.at[100:].set(1e6), next_obs=datas[1].next_obs.at[100:].set(1e6))
+    again, _ = _update_seeds([jax.tree.map(jnp.copy, st) for st in states], [datas[0], bad, datas[2]],
+                             jnp.stack(upd), cfg, 6)
+    for x, y in zip(jax.tree.leaves(again[1]), jax.tree.leaves(out[1]), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+def test_act_for_several_seeds_equals_each_seed_alone():
+    from varp_jax.train import _act_and_split, _act_and_split_seeds
+
+    cfg = sac.SACConfig(hidden=(16, 16))
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)
+    states = [sac.init(keys[i], 5, 2, cfg) for i in range(3)]
+    obs = np.asarray(jax.random.normal(keys[3], (3, 4, 5)))
+    act, new = _act_and_split_seeds([s.actor_params for s in states], jnp.asarray(obs),
+                                    [keys[4], keys[5], keys[0]], states[0].actor_spec)
+    assert act.shape == (3, 4, 2)
+    for i, k in enumerate([keys[4], keys[5], keys[0]]):
+        a1, k1 = _act_and_split(states[i], jnp.asarray(obs[i]), k)
+        np.testing.assert_allclose(np.asarray(act[i]), np.asarray(a1), rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(np.asarray(new[i]), np.asarray(k1))

@@ -465,9 +465,41 @@ def _act_and_split(state: sac.SACState, obs: jax.Array, key: jax.Array) -> tuple
     return sac.act(state, obs, k), key
 
 
-@functools.partial(jax.jit, static_argnames=("deterministic",))
-def _act_seeds(states: sac.SACState, obs: jax.Array, keys: jax.Array, deterministic: bool = False):
-    return jax.vmap(lambda st, o, k: sac.act(st, o, k, deterministic))(states, obs, keys)
+@functools.partial(jax.jit, static_argnames=("cfg", "num_steps"), donate_argnums=(0,))
+def _update_seeds(states: list[sac.SACState], datas: list[sac.ReplayData], keys: jax.Array,
+                  cfg: sac.SACConfig, num_steps: int) -> tuple[list[sac.SACState], sac.SACMetrics]:
+    """``sac.update_many`` for S seeds in one device call, each seed sampling from its OWN buffer:
+    per step the S batches are gathered (``[S, batch]`` rows) and one vmapped ``_update`` runs on
+    them. Unlike stacking the replay data for ``_update_many_seeds`` (a copy of every seed's whole
+    buffer at each call: 1.7 GB for 5 MetaWorld seeds at 1M transitions), nothing but the batches
+    moves. The states are stacked and unstacked inside the call. Same keys and results as S calls
+    of ``sac.update_many``; metrics are ``[S]``. Single device (see :func:`seed_sharding`)."""
+    n = len(states)
+    stacked = _stack(states)
+    step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(keys), 0, 1)  # [K, S]
+
+    def body(st: sac.SACState, ks: jax.Array) -> tuple[sac.SACState, sac.SACMetrics]:
+        k_sample, k_update = jnp.swapaxes(jax.vmap(jax.random.split)(ks), 0, 1)
+        batch = _stack([sac.sample_batch(datas[i], k_sample[i], cfg.batch_size) for i in range(n)])
+        return jax.vmap(lambda s_, b, k: sac._update(s_, b, k, cfg))(st, batch, k_update)
+
+    stacked, metrics = jax.lax.scan(body, stacked, step_keys)
+    return _unstack(stacked, n), jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _act_and_split_seeds(actor_params: list[dict], obs: jax.Array, keys: list[jax.Array],
+                         spec: tuple) -> tuple[jax.Array, list[jax.Array]]:
+    """:func:`_act_and_split` for S seeds in one dispatch: actions ``[S, N, A]`` and the S new keys.
+    Takes only the actors' parameters (not S whole SAC states: fewer arguments to dispatch, nothing
+    stacked on the host side)."""
+    actor = sac.Actor(*spec)
+    acts, new_keys = [], []
+    for p, o, key in zip(actor_params, obs, keys, strict=True):
+        key, k = jax.random.split(key)
+        acts.append(sac._sample_action(actor, p, o, k)[0])
+        new_keys.append(key)
+    return jnp.stack(acts), new_keys
 
 
 def seed_sharding(num_seeds: int) -> jax.sharding.NamedSharding | None:
@@ -491,9 +523,12 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
         L = learners[0]
         act, L.key = _act_and_split(L.sac_state, jnp.asarray(obs[0]), L.key)
         return np.asarray(act)[None]
-    states = _stack([L.sac_state for L in learners])
-    keys = jnp.stack([L._split() for L in learners])
-    return np.asarray(_act_seeds(states, jnp.asarray(obs), keys))
+    spec = learners[0].sac_state.actor_spec
+    act, keys = _act_and_split_seeds([L.sac_state.actor_params for L in learners], jnp.asarray(obs),
+                                     [L.key for L in learners], spec)
+    for L, k in zip(learners, keys, strict=True):
+        L.key = k
+    return np.asarray(act)
 
 
 def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]:
@@ -509,12 +544,14 @@ def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]
         metrics = [m]
     else:
         keys = jnp.stack([L._split() for L in learners])
-        args = (_stack([L.sac_state for L in learners]), _stack(datas), keys)
         sharding = seed_sharding(len(learners))
-        if sharding is not None:  # seeds spread over the local devices (a mesh with a "seed" axis)
-            args = jax.device_put(args, sharding)
-        states, m = _update_many_seeds(*args, cfg, k_steps)
-        for L, st in zip(learners, _unstack(states, len(learners)), strict=True):
+        if sharding is None:  # one device: each seed samples from its own buffer, nothing stacked
+            states, m = _update_seeds([L.sac_state for L in learners], datas, keys, cfg, k_steps)
+        else:  # seeds spread over the local devices (a mesh with a "seed" axis)
+            args = jax.device_put((_stack([L.sac_state for L in learners]), _stack(datas), keys), sharding)
+            stacked, m = _update_many_seeds(*args, cfg, k_steps)
+            states = _unstack(stacked, len(learners))
+        for L, st in zip(learners, states, strict=True):
             L.sac_state = st
         metrics = _unstack(m, len(learners))
     out = []
