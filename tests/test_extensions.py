@@ -1,8 +1,8 @@
 """Extension points used without editing the package: tasks, labellers, reward networks, goal texts.
 
-The custom task is a point mass on a plane (two slide joints, a site as track point, a fixed
-camera). It is defined at the top level of this module, so the pool's spawned workers can import
-it; one small PEBBLE run trains on it with a custom labeller and a custom reward network.
+The custom task is the point mass of ``examples/custom_task.py`` (two slide joints, a site as track
+point, a fixed camera), subclassed at the top level of this module, so the pool's spawned workers can
+import it; one small PEBBLE run trains on it with a custom labeller and a custom reward network.
 """
 
 from __future__ import annotations
@@ -14,12 +14,10 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
@@ -31,78 +29,16 @@ from varp_jax.envs.pool import EnvPool
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vlm_server import ScriptedServer, two_stage  # noqa: E402
 
+from examples.custom_task import PointMass as _ExamplePointMass  # noqa: E402
+
 TASK = "test-point-mass"
-POINT_MASS_XML = """
-<mujoco model="point-mass">
-  <option timestep="0.02"/>
-  <worldbody>
-    <light pos="0 0 3" dir="0 0 -1"/>
-    <geom name="floor" type="plane" size="1 1 0.05" rgba="0.8 0.8 0.8 1"/>
-    <site name="goal" pos="0.5 0.5 0.01" size="0.08" rgba="0 0.8 0 1"/>
-    <body name="mass" pos="0 0 0.05">
-      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
-      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
-      <geom type="sphere" size="0.05" mass="0.1" rgba="1 0 0 1" contype="0" conaffinity="0"/>
-      <site name="track" size="0.01"/>
-    </body>
-    <camera name="top" pos="0 -1.5 2" xyaxes="1 0 0 0 0.8 0.6"/>
-  </worldbody>
-  <actuator>
-    <motor joint="x" ctrlrange="-1 1" ctrllimited="true"/>
-    <motor joint="y" ctrlrange="-1 1" ctrllimited="true"/>
-  </actuator>
-</mujoco>
-"""
 
 
-class PointMass(varp_jax.Env):
-    """Reach the green disc: reward ``-distance``, success within 0.1, 50 steps per episode."""
+class PointMass(_ExamplePointMass):
+    """The point mass of ``examples/custom_task.py`` (reward ``-distance``, success within 0.1, 50
+    steps), registered under the test's own name. A top-level class, so spawned workers import it."""
 
     name = TASK
-    obs_dim, act_dim, max_episode_steps = 4, 2, 50
-    has_success = True
-    default_camera = varp_jax.CameraSpec(kind="fixed", name="top")
-
-    def __init__(self, width: int = 224, height: int = 224, camera: varp_jax.CameraSpec | None = None,
-                 shadows: bool = False):
-        self._model = mujoco.MjModel.from_xml_string(POINT_MASS_XML)
-        self._data = mujoco.MjData(self._model)
-        self._track = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_SITE, "track")
-        self._goal = self._model.site("goal").pos[:2].copy()
-        self._rng = np.random.default_rng()
-        self._t = 0
-        super().__init__(width, height, camera, shadows)
-
-    @property
-    def mj_model(self) -> mujoco.MjModel:
-        return self._model
-
-    @property
-    def mj_data(self) -> mujoco.MjData:
-        return self._data
-
-    def _obs(self) -> np.ndarray:
-        return np.concatenate([self._data.qpos, self._data.qvel]).astype(np.float32)
-
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        mujoco.mj_resetData(self._model, self._data)
-        self._data.qpos[:] = self._rng.uniform(-0.5, 0.5, 2)
-        mujoco.mj_forward(self._model, self._data)
-        self._t = 0
-        return self._obs()
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        self._data.ctrl[:] = np.clip(action, -1.0, 1.0)
-        for _ in range(2):
-            mujoco.mj_step(self._model, self._data)
-        self._t += 1
-        dist = float(np.linalg.norm(self._data.qpos - self._goal))
-        return self._obs(), -dist, False, self._t >= self.max_episode_steps, {"success": float(dist < 0.1)}
-
-    def track_point(self) -> np.ndarray:
-        return self._data.site_xpos[self._track].copy()
 
 
 varp_jax.register(TASK, PointMass, overwrite=True)
