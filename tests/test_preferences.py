@@ -193,6 +193,10 @@ def test_device_arrays_track_the_host_ring_incrementally():
 
     saved = buf.state_dict()
     assert saved["data"]["obs_a"].shape[0] == len(buf)  # rows, not the whole ring
+    views = buf.state_dict(copy=False)["data"]
+    assert np.shares_memory(views["obs_a"], buf.data["obs_a"])
+    assert not np.shares_memory(saved["data"]["obs_a"], buf.data["obs_a"])
+    np.testing.assert_array_equal(views["obs_a"], saved["data"]["obs_a"])
     other = PreferenceBuffer(1)
     other.load_state_dict(saved)
     other.add(*_pairs(1, seed=99), np.array([1.0]))

@@ -101,6 +101,12 @@ def test_state_dict_round_trip():
     _fill(buf, 1, 4, t0=9), _fill(other, 1, 4, t0=9)  # both continue identically
     np.testing.assert_array_equal(np.asarray(other.data().obs), np.asarray(buf.data().obs))
     np.testing.assert_array_equal(np.asarray(other.data().reward), np.asarray(buf.data().reward))
+    # copy=False (what checkpoints pickle): views of the live buffer with the same contents
+    views, copies = buf.state_dict(copy=False), buf.state_dict()
+    assert np.shares_memory(views["obs"], buf._host["obs"])
+    assert not np.shares_memory(copies["obs"], buf._host["obs"])
+    for k, v in copies.items():
+        np.testing.assert_array_equal(views[k], v)
 
 
 def test_data_drives_update_many():

@@ -128,12 +128,14 @@ class PreferenceBuffer:
         n = len(self)
         return self.data["true_return_a"][:n], self.data["true_return_b"][:n]
 
-    def state_dict(self) -> dict:
-        """A copy of the stored rows only (``len(self)``, not ``capacity``: copying the whole ring
-        would make its untouched pages resident, 1.7 GB for 10k pairs of 500 steps)."""
+    def state_dict(self, copy: bool = True) -> dict:
+        """The stored rows only (``len(self)``, not ``capacity``: copying the whole ring would make
+        its untouched pages resident, 1.7 GB for 10k pairs of 500 steps). ``copy=False``: views,
+        valid until the next ``add`` (for a checkpoint that pickles them at once)."""
         n = len(self)
+        take = (lambda v: v[:n].copy()) if copy else (lambda v: v[:n])
         return {"capacity": self.capacity, "index": self.index, "full": self.full,
-                "data": {k: v[:n].copy() for k, v in self.data.items()}, "labeller": self.labeller.copy()}
+                "data": {k: take(v) for k, v in self.data.items()}, "labeller": self.labeller.copy()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.capacity, self.index, self.full = int(sd["capacity"]), int(sd["index"]), bool(sd["full"])

@@ -167,10 +167,13 @@ class ReplayBuffer:
         return self._host["learned_reward"][: self._size].copy()
 
     # ---------------------------------------------------------------- checkpointing
-    def state_dict(self) -> dict[str, Any]:
-        """Plain numpy arrays (first ``size`` rows in storage order) and the ring counters."""
+    def state_dict(self, copy: bool = True) -> dict[str, Any]:
+        """Plain numpy arrays (first ``size`` rows in storage order) and the ring counters.
+        ``copy=False`` returns views of the buffer (valid until the next ``add``): what a checkpoint
+        that pickles them at once needs, without a transient copy (336 MB at 1M MetaWorld rows)."""
         self._pull_learned_reward()
-        out: dict[str, Any] = {k: v[: self._size].copy() for k, v in self._host.items()}
+        take = (lambda v: v[: self._size].copy()) if copy else (lambda v: v[: self._size])
+        out: dict[str, Any] = {k: take(v) for k, v in self._host.items()}
         out.update(capacity=self.capacity, ptr=self._ptr, size=self._size, n_added=self._n_added)
         return out
 

@@ -202,7 +202,9 @@ class Trainer:
         return {"sac": self.sac_state, "reward": self.reward_state, "key": self.key}
 
     def host_state(self) -> dict[str, Any]:
-        return {**self._host_side_state(), "replay": self.replay.state_dict()}
+        """Everything on the host a checkpoint holds. The big arrays are VIEWS of the live buffers
+        (no transient copy of up to 2 GB at checkpoint time): pickle it before the run goes on."""
+        return {**self._host_side_state(), "replay": self.replay.state_dict(copy=False)}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
@@ -212,7 +214,7 @@ class Trainer:
     def _host_side_state(self) -> dict[str, Any]:
         """What :meth:`_init_host_side` set up, as it stands (for checkpoints)."""
         return {"step": self.step, "episodes": self.episodes, "store": self.store.state_dict(),
-                "prefs": self.prefs.state_dict(), "schedule": self.schedule.state_dict(),
+                "prefs": self.prefs.state_dict(copy=False), "schedule": self.schedule.state_dict(),
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self.recent[-100:]}
 
