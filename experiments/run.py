@@ -91,7 +91,8 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         out = Path(q.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(q.to_json(), indent=2))
-    from varp_jax.train import MultiSeedTrainer, make_trainer
+    from varp_jax.launch import make_trainer
+    from varp_jax.train import MultiSeedTrainer
 
     if r.backend == "mjx":
         print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}")

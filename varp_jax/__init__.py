@@ -13,8 +13,8 @@ first use of an environment name picks a headless GL backend). Everything not li
   :func:`reward_predict`, :class:`PreferenceBuffer`, :class:`EpisodeStore`, :class:`FeedbackConfig`.
 * Labellers: :class:`Labeller`, :class:`QueryPair`, :func:`make_teacher`, :func:`make_vlm_labeller`,
   :class:`VLMConfig`.
-* Training: :class:`RunConfig`, :func:`run_training` (``varp_jax.train.train``; the submodule
-  ``varp_jax.train`` also has ``resolve`` and ``Trainer``).
+* Training: :class:`RunConfig`, :func:`run_training` (``varp_jax.launch.train``; the submodule
+  ``varp_jax.train`` has ``resolve`` and ``Trainer``).
 
 Extension points (no edits to the package needed; ``docs/readme/library.md`` has examples): your
 own task with :func:`register` (an :class:`Env` subclass); your own labeller object and reward
@@ -64,7 +64,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "make_vlm_labeller": ("varp_jax.labelling.vlm", "make_vlm_labeller"),
     "VLMConfig": ("varp_jax.labelling.vlm_client", "VLMConfig"),
     "RunConfig": ("varp_jax.config", "RunConfig"),
-    "run_training": ("varp_jax.train", "train"),
+    "run_training": ("varp_jax.launch", "train"),
 }
 
 __all__ = sorted(_EXPORTS)

@@ -664,31 +664,3 @@ def with_labeller(r: Resolved, labeller: Any) -> Resolved:
         raise ValueError(f"labeller.needs_images must be None, 'sketch' or 'final', got "
                          f"{labeller.needs_images!r}")
     return dataclasses.replace(r, labeller=str(labeller.name), images=labeller.needs_images)
-
-
-def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> dict[str, Any]:
-    """Resolve ``cfg``, train, and return a summary (the library entry point).
-
-    Extension points (both default to what ``cfg`` asks for):
-
-    * ``labeller``: your own :class:`~varp_jax.labelling.base.Labeller` object (see
-      :class:`Trainer`), e.g. a VLM labeller built with
-      :func:`~varp_jax.labelling.vlm.make_vlm_labeller` and a custom goal text.
-    * ``reward_net``: a zero-argument factory of a ``flax.linen.Module`` mapping
-      ``[..., obs_dim + act_dim] -> [..., 1]``, used for every reward-model member instead of the
-      MLP (:attr:`~varp_jax.reward_model.RewardConfig.net`).
-    """
-    r = resolve(cfg)
-    if reward_net is not None:
-        r = dataclasses.replace(r, reward=dataclasses.replace(r.reward, net=reward_net))
-    return make_trainer(r, labeller=labeller).run()
-
-
-def make_trainer(r: Resolved, labeller: Any = None) -> Trainer:
-    """The trainer of ``r.backend``: :class:`Trainer` (CPU pools) or
-    :class:`varp_jax.mjx.loop.MJXTrainer` (the jitted MJX loop)."""
-    if r.backend == "mjx":
-        from varp_jax.mjx.loop import MJXTrainer
-
-        return MJXTrainer(r, labeller=labeller)
-    return Trainer(r, labeller=labeller)

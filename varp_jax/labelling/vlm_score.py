@@ -15,7 +15,7 @@ import numpy as np
 from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
 from varp_jax.labelling.parsing import parse_score
 from varp_jax.labelling.prompts import fill, load_prompt
-from varp_jax.labelling.vlm import _VLMLabellerBase
+from varp_jax.labelling.vlm_base import _VLMLabellerBase
 from varp_jax.labelling.vlm_client import VLMConfig
 
 
