@@ -184,3 +184,18 @@ def test_pool_autoreset_keeps_episode_record():
         assert rec.frame.shape == (48, 48, 3) and rec.camera.width == 48
         assert rec.success is None
         assert np.isclose(rec.true_return, rec.rewards.sum())
+
+
+def test_a_script_without_main_guard_gets_a_helpful_error(tmp_path):
+    """Spawned workers re-import the main script: without ``if __name__ == "__main__":`` they die at
+    start-up, and the pool's error says why instead of only 'worker died'."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "no_guard.py"
+    script.write_text("from varp_jax.envs.pool import EnvPool\nEnvPool('cheetah', 2, seed=0)\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode != 0
+    assert "died" in res.stderr and 'if __name__ == "__main__":' in res.stderr, res.stderr[-2000:]

@@ -183,12 +183,14 @@ class EnvPool:
         try:
             status, payload = self._conns[i].recv()
         except EOFError as e:
-            hint = ""
+            hints = ["workers are spawned processes that import your main script again, so a script "
+                     "must start its pool or training under `if __name__ == \"__main__\":`"]
             if registered(self.task) is not None:
-                hint = (" (a task registered at run time must be importable in a spawned process: define its "
-                        "constructor at the top level of a module or script file, or register a "
-                        "'module:attr' string)")
-            raise RuntimeError(f"env worker {i} of {self.task!r} died{hint}") from e
+                hints.append("a task registered at run time must be importable in a spawned process: define "
+                             "its constructor at the top level of a module or script file, or register a "
+                             "'module:attr' string")
+            raise RuntimeError(f"env worker {i} of {self.task!r} died (its error is above, on stderr). "
+                               f"Common causes: {'; '.join(hints)}.") from e
         if status == "error":
             raise RuntimeError(f"env worker {i} of {self.task!r} failed:\n{payload}")
         return payload
