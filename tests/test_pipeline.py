@@ -354,3 +354,27 @@ def test_compile_cache_is_reused_by_the_next_run(tmp_path: Path) -> None:
                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert off.returncode == 0 and "compilation cache: off" in off.stdout, off.stderr[-2000:]
     assert "Persistent compilation cache hit" not in off.stdout + off.stderr
+
+
+def test_new_transitions_are_trained_on_the_learned_reward(tmp_path: Path) -> None:
+    """Every transition SAC learns from carries r_hat(s, a) of the current reward model, also those
+    added after the last feedback session (B-Pref stores r_hat with each new transition); before the
+    fix they kept 0 until the next session, and after the label budget ran out, for good."""
+    from varp_jax import reward_model as rm
+    from varp_jax.launch import make_trainer
+    from varp_jax.train import resolve
+
+    # budget spent at the first session (step 2000): 1000 later steps rely on labelling new rows
+    trainer = make_trainer(resolve(small_cfg(tmp_path / "run", "pebble", max_feedback=8)))
+    summary = trainer.run()
+    assert summary["steps"] == STEPS and trainer.schedule.sessions == 1
+    buf = trainer.replay
+    tail = buf.unlabelled  # rows added after the last SAC update (no update has used them yet)
+    assert tail <= trainer.r.run.update_every * trainer.r.num_envs
+    data = buf.data()
+    want = np.asarray(rm.predict(trainer.reward_state.params, data.obs, data.act))[: buf.size]
+    got = np.asarray(data.reward)[: buf.size]
+    newest = (buf.state_dict()["ptr"] - tail + np.arange(tail)) % buf.capacity
+    labelled = np.setdiff1d(np.arange(buf.size), newest)
+    assert labelled.size >= STEPS - tail - 1
+    np.testing.assert_allclose(got[labelled], want[labelled], rtol=1e-5, atol=1e-6)

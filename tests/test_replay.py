@@ -90,7 +90,7 @@ def test_state_dict_round_trip():
     buf.relabel(lambda o, a: o[:, 0] * 3.0)
     sd = buf.state_dict()
     assert all(isinstance(v, np.ndarray) for k, v in sd.items() if k not in ("capacity", "ptr", "size",
-                                                                              "n_added"))
+                                                                              "n_added", "n_labelled"))
     assert sd["ptr"] == 6 and sd["size"] == 30 and sd["n_added"] == 36
     np.testing.assert_allclose(sd["learned_reward"], sd["obs"][:, 0] * 3.0)
     other = ReplayBuffer(D, A, capacity=30)
@@ -116,3 +116,37 @@ def test_data_drives_update_many():
     state = sac.init(jax.random.key(0), D, A, cfg)
     state, m = sac.update_many(state, buf.data(use_true_reward=True), jax.random.key(1), cfg, num_steps=4)
     assert int(state.step) == 4 and np.isfinite(float(m.critic_loss))
+
+
+def test_label_new_gives_fresh_rows_the_current_reward():
+    """Rows added after a relabel get the learned reward from ``label_new`` (B-Pref stores r_hat(s, a)
+    with every transition), across a wrap; rows given an explicit learned reward survive a host pull."""
+    f = lambda o, a: o[:, 0] * 3.0 + a[:, 0]  # noqa: E731
+    buf = ReplayBuffer(D, A, capacity=30)
+    _fill(buf, 4, 4)
+    buf.relabel(f)
+    assert buf.unlabelled == 0 and buf.label_new(f) == 0
+    _fill(buf, 5, 4, t0=4)  # 36 rows in all: wraps, 20 unlabelled
+    assert buf.unlabelled == 20
+    before = np.asarray(buf.data().reward)
+    assert np.sum(before == 0.0) >= 19  # the fresh rows carry no learned reward yet
+    assert buf.label_new(f) == 20 and buf.unlabelled == 0
+    sd = buf.state_dict()
+    np.testing.assert_allclose(sd["learned_reward"], sd["obs"][:, 0] * 3.0 + sd["act"][:, 0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(buf.data().reward), np.asarray(f(buf.data().obs, buf.data().act)),
+                               rtol=1e-6)
+    # an explicit learned reward written on the host is not overwritten by a later pull of the device copy
+    row = _step(100, 2)
+    buf.add(**row, learned_reward=np.array([7.0, 8.0]))
+    buf.relabel(f)  # device newer than host for every synced row...
+    buf.add(**_step(101, 2), learned_reward=np.array([5.0, 6.0]))  # ...and these two are host-only
+    last = (buf.state_dict()["ptr"] - 2 + np.arange(2)) % 30  # ring slots of the two newest rows
+    np.testing.assert_allclose(buf.learned_reward()[last], [5.0, 6.0])
+    older = (last[0] - 1) % 30
+    np.testing.assert_allclose(buf.learned_reward()[older], f(buf.get(np.array([older]))["obs"],
+                                                                buf.get(np.array([older]))["act"])[0],
+                               rtol=1e-6)
+    assert buf.state_dict()["n_labelled"] == buf.state_dict()["n_added"] - 2
+    other = ReplayBuffer(D, A, capacity=30)
+    other.load_state_dict(buf.state_dict())
+    assert other.unlabelled == 2 and other.label_new(f) == 2

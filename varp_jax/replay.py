@@ -9,7 +9,11 @@ Design (chosen by ``benchmarks/bench_replay.py``, numbers in ``docs/readme/sac.m
   than ``capacity`` rows were added between syncs;
 * ``relabel`` runs the reward model over the device mirror in large jitted chunks (gather ->
   ``reward_fn`` -> donated scatter) and never moves observations across the host/device boundary;
-  the host copy of the learned reward is refreshed lazily (``state_dict``, ``learned_reward``).
+  the host copy of the learned reward is refreshed lazily (``state_dict``, ``learned_reward``);
+* ``label_new`` gives the rows added since the last labelling their learned reward (B-Pref stores
+  ``r_hat(s, a)`` with every new transition); the trainer calls it before each SAC update, which
+  gives the same rewards as labelling at insertion, since the reward model only changes when the
+  whole buffer is relabelled.
 """
 
 from __future__ import annotations
@@ -46,6 +50,15 @@ def _relabel_chunk(reward_fn: Partial, obs: jax.Array, act: jax.Array, reward: j
     return reward.at[jnp.where(valid, idx, reward.shape[0])].set(r, mode="drop")
 
 
+@functools.partial(jax.jit, donate_argnums=(3,))
+def _label_rows(reward_fn: Partial, obs: jax.Array, act: jax.Array, reward: jax.Array,
+                idx: jax.Array) -> jax.Array:
+    """``reward[idx] <- reward_fn(obs[idx], act[idx])``; ``idx`` past the end (padding) is dropped."""
+    safe = jnp.minimum(idx, reward.shape[0] - 1)
+    r = reward_fn(obs[safe], act[safe]).reshape(-1).astype(reward.dtype)
+    return reward.at[idx].set(r, mode="drop")
+
+
 def _bucket(n: int) -> int:
     return max(256, 1 << (n - 1).bit_length())
 
@@ -65,6 +78,7 @@ class ReplayBuffer:
         self._size = 0
         self._n_added = 0  # total rows ever added (monotone)
         self._n_synced = 0  # value of _n_added at the last device sync
+        self._n_labelled = 0  # value of _n_added when the learned reward was last brought up to date
         self._dev: dict[str, jax.Array] | None = None
         self._host_reward_stale = False  # device learned_reward is newer than the host copy
 
@@ -78,7 +92,6 @@ class ReplayBuffer:
         b = np.shape(obs)[0]
         if b > self.capacity:
             raise ValueError(f"batch of {b} rows exceeds capacity {self.capacity}")
-        self._pull_learned_reward()  # keep host/device consistent before writing fresh rows
         idx = (self._ptr + np.arange(b)) % self.capacity
         vals = {"obs": obs, "act": act, "next_obs": next_obs, "true_reward": true_reward,
                 "learned_reward": np.zeros(b) if learned_reward is None else learned_reward,
@@ -136,10 +149,41 @@ class ReplayBuffer:
                                     size, chunk)
         dev["learned_reward"] = reward
         self._host_reward_stale = True
+        self._n_labelled = self._n_added
+
+    def label_new(self, reward_fn: Callable[[jax.Array, jax.Array], jax.Array]) -> int:
+        """Set the learned reward of the rows added since the last :meth:`relabel` / ``label_new``
+        to ``reward_fn(obs, act)`` (one jitted call on the device, bucketed sizes). Returns how many
+        rows it labelled. Rows added with an explicit ``learned_reward`` are labelled again."""
+        pending = min(self._n_added - self._n_labelled, self._size)
+        if pending <= 0:
+            return 0
+        dev = self._sync()
+        fn = reward_fn if isinstance(reward_fn, Partial) else Partial(reward_fn)
+        n = _bucket(pending)
+        idx = np.full(n, self.capacity, np.int32)  # padding rows are dropped by the scatter
+        idx[:pending] = (self._ptr - pending + np.arange(pending)) % self.capacity
+        dev["learned_reward"] = _label_rows(fn, dev["obs"], dev["act"], dev["learned_reward"],
+                                            jnp.asarray(idx))
+        self._host_reward_stale = True
+        self._n_labelled = self._n_added
+        return pending
+
+    @property
+    def unlabelled(self) -> int:
+        """Rows added since the learned reward was last brought up to date."""
+        return min(self._n_added - self._n_labelled, self._size)
 
     def _pull_learned_reward(self) -> None:
+        """Refresh the host copy of the learned reward from the device, except the rows written on
+        the host since the last sync (the device does not have them yet), so ``add`` need not pull."""
         if self._host_reward_stale and self._dev is not None:
-            self._host["learned_reward"][:] = np.asarray(self._dev["learned_reward"])
+            pending = min(self._n_added - self._n_synced, self.capacity)
+            if pending < self.capacity:
+                keep = (self._ptr - pending + np.arange(pending)) % self.capacity
+                newer = self._host["learned_reward"][keep].copy()
+                self._host["learned_reward"][:] = np.asarray(self._dev["learned_reward"])
+                self._host["learned_reward"][keep] = newer
             self._host_reward_stale = False
 
     # ---------------------------------------------------------------- reading (host)
@@ -174,7 +218,8 @@ class ReplayBuffer:
         self._pull_learned_reward()
         take = (lambda v: v[: self._size].copy()) if copy else (lambda v: v[: self._size])
         out: dict[str, Any] = {k: take(v) for k, v in self._host.items()}
-        out.update(capacity=self.capacity, ptr=self._ptr, size=self._size, n_added=self._n_added)
+        out.update(capacity=self.capacity, ptr=self._ptr, size=self._size, n_added=self._n_added,
+                   n_labelled=self._n_labelled)
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -187,4 +232,6 @@ class ReplayBuffer:
             self._host[k][size:] = 0.0
         self._ptr, self._size = int(state["ptr"]), size
         self._n_added = self._n_synced = int(state["n_added"])
+        # checkpoints written before label_new existed: their rows count as labelled (as then)
+        self._n_labelled = int(state.get("n_labelled", self._n_added))
         self._dev, self._host_reward_stale = None, False

@@ -536,8 +536,11 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
 def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]:
     """One fused SAC call of ``k_steps`` updates for every seed (vmapped when several)."""
     for L in learners:
-        if L._phase_reward() == "entropy":
+        phase = L._phase_reward()
+        if phase == "entropy":
             L._relabel_entropy()
+        elif phase == "learned":  # the transitions added since the last update get r_hat(s, a)
+            L.replay.label_new(Partial(L._predict, L.reward_state.params))
     datas = [L.replay.data(use_true_reward=not L.pref_based) for L in learners]
     cfg = learners[0].r.sac
     if len(learners) == 1:
