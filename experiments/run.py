@@ -2,7 +2,9 @@
 
 Every field of :class:`varp_jax.config.RunConfig` is a flag (``--help`` lists them with their help
 texts). Bad input is refused before any work starts with a message starting ``error:`` and exit
-code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2).
+code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2). SIGINT (Ctrl-C) or SIGTERM
+(``timeout``) writes a checkpoint at the next safe step and exits with code 130; ``--resume``
+continues from it.
 """
 
 from __future__ import annotations
@@ -105,5 +107,11 @@ def main(cfg: RunConfig) -> dict | list[dict]:
     return summaries[0] if len(rs) == 1 else summaries
 
 if __name__ == "__main__":
-    main(tyro.cli(RunConfig, description=__doc__))
+    from varp_jax.run_io import RunInterrupted
+
+    try:
+        main(tyro.cli(RunConfig, description=__doc__))
+    except RunInterrupted as e:  # SIGINT/SIGTERM: a checkpoint was written first
+        print(f"interrupted: {e}", file=sys.stderr)
+        sys.exit(130)
     sys.exit(0)

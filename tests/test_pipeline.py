@@ -378,3 +378,39 @@ def test_new_transitions_are_trained_on_the_learned_reward(tmp_path: Path) -> No
     labelled = np.setdiff1d(np.arange(buf.size), newest)
     assert labelled.size >= STEPS - tail - 1
     np.testing.assert_allclose(got[labelled], want[labelled], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig: int) -> None:
+    """Ctrl-C or ``timeout`` (SIGTERM) loses nothing: the run checkpoints at the next safe step (no
+    regular checkpoint is due: --checkpoint-every is larger than the run) and exits 130."""
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "experiments.run", "--task", "cheetah", "--method", "pebble", "--labeller",
+            "scripted", "--small", "--steps", str(STEPS), "--out", str(out), "--eval-episodes", "1",
+            "--log-every", "500", "--checkpoint-every", "100000", "--no-progress", "--compile-cache", ""]
+    proc = subprocess.Popen(args, cwd=REPO, env=_env_no_key(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if metrics.exists() and any(r["step"] >= 1000 for r in read_jsonl(metrics)):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "writing a checkpoint" in err and "continue with --resume" in err
+    step = int((out / "checkpoints" / "LATEST").read_text().strip().removeprefix("step_"))
+    assert 1000 <= step < STEPS
+    event = read_jsonl(out / "events.jsonl")[-1]
+    assert (event["step"], event["event"], event["signal"]) == (step, "interrupted", signal.Signals(sig).name)
+    summary = run_cli.main(small_cfg(out, "pebble", resume=True, checkpoint_every=100_000))
+    assert summary["steps"] == STEPS
+    assert [e["event"] for e in read_jsonl(out / "events.jsonl")] == ["interrupted", "resumed"]
+    steps = [r["step"] for r in read_jsonl(metrics)]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice

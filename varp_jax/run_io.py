@@ -39,6 +39,52 @@ def enable_compile_cache(path: str | os.PathLike | None) -> str | None:
     return str(p)
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT or SIGTERM after writing a checkpoint at ``step`` (continue it with
+    ``--resume``). A ``KeyboardInterrupt``, so ``except Exception`` does not swallow it."""
+
+    def __init__(self, step: int, signame: str, checkpoints: list[str]):
+        self.step, self.signame, self.checkpoints = step, signame, checkpoints
+        super().__init__(f"{signame}: stopped at step {step:,} after writing a checkpoint "
+                         f"({', '.join(checkpoints)}); continue with --resume")
+
+
+class GracefulStop:
+    """Context manager: the first SIGINT/SIGTERM sets :attr:`signame` (the loop then checkpoints at
+    its next safe point and raises :class:`RunInterrupted`); a second one interrupts at once. Only
+    installs handlers in the main thread; restores the previous ones on exit."""
+
+    def __init__(self) -> None:
+        self.signame: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> GracefulStop:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        import signal
+        import sys
+
+        if self.signame is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping without a checkpoint")
+        self.signame = signal.Signals(signum).name
+        print(f"\n{self.signame}: writing a checkpoint at the next safe step, then stopping "
+              f"(send it again to stop at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
+
+
 class NonFiniteError(RuntimeError):
     """A loss became NaN or inf; the run stops and the last good checkpoint stays intact."""
 

@@ -37,7 +37,15 @@ from varp_jax.preferences import (
 )
 from varp_jax.presets import MJX, MJX_TASKS, preset
 from varp_jax.replay import ReplayBuffer
-from varp_jax.run_io import Checkpointer, MetricsLog, NonFiniteError, label_cached, make_labeller
+from varp_jax.run_io import (
+    Checkpointer,
+    GracefulStop,
+    MetricsLog,
+    NonFiniteError,
+    RunInterrupted,
+    label_cached,
+    make_labeller,
+)
 
 SCRIPTED = ("scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic")
 
@@ -366,13 +374,16 @@ class Trainer:
     def maybe_resume(self) -> None:
         if not self.r.run.resume:
             return
-        if self.ckpt.latest() is not None:
+        resumed = self.ckpt.latest() is not None
+        if resumed:
             self.load(*self.ckpt.restore(self._restore_like))
             print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
         else:
             print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
         # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
         self.log.truncate_after(self.step)
+        if resumed:
+            self.log.write("events", {"step": self.step, "event": "resumed"})
 
     def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar,
                    prev: int | None = None) -> None:
@@ -398,6 +409,16 @@ class Trainer:
             tc = time.perf_counter()
             self.ckpt.save(self.step, self.jax_state(), self.host_state())
             self._timed("checkpoint", tc)
+
+    def checkpoint_now(self) -> Path:
+        """Write a checkpoint at the current step unless the latest one is already there."""
+        latest = self.ckpt.latest()
+        if latest is not None and latest.name == f"step_{self.step:09d}":
+            return latest
+        tc = time.perf_counter()
+        path = self.ckpt.save(self.step, self.jax_state(), self.host_state())
+        self._timed("checkpoint", tc)
+        return path
 
     def _end_episode(self, rec) -> None:
         extras = {"track": rec.track}
@@ -580,11 +601,36 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
                            f"one by one")
     obs = pool.reset().reshape(S, n, -1)
     k_steps = max(1, int(r.run.update_every * n * r.utd))
-    pending = 0
     t0, s0 = time.time(), learners[0].step
     bar = _progress(r.steps, s0, r.run.progress)
     infos: list[dict[str, float]] = [{} for _ in learners]
+    try:
+        with GracefulStop() as stop:  # SIGINT/SIGTERM: checkpoint at the next safe step, then stop
+            _loop(learners, pool, obs, k_steps, t0, s0, bar, infos, stop)
+    finally:
+        bar.close()
+    wall = time.time() - t0
+    return [{"steps": L.step, "wall_s": wall, **L._row(info, 0.0)} for L, info in zip(learners, infos,
+                                                                                      strict=True)]
+
+
+def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:
+    """After a signal (see :class:`GracefulStop`): checkpoint every learner and raise."""
+    if stop.signame is None:
+        return
+    paths = [str(L.checkpoint_now()) for L in learners]
+    for L in learners:
+        L.log.write("events", {"step": L.step, "event": "interrupted", "signal": stop.signame})
+    raise RunInterrupted(learners[0].step, stop.signame, paths)
+
+
+def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int, t0: float, s0: int, bar,
+          infos: list[dict[str, float]], stop: GracefulStop) -> None:
+    """The environment loop of :func:`run_learners` (``infos`` is updated in place)."""
+    r = learners[0].r
+    S, n = len(learners), r.num_envs
     lead = learners[0]
+    pending = 0
     while lead.step < r.steps:
         tc = time.perf_counter()
         act = _act_all(learners, obs)
@@ -606,7 +652,7 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
             L.step += n
         if lead.step >= r.seed_steps and pending >= r.run.update_every * n:
             tc = time.perf_counter()
-            infos = _update_all(learners, k_steps)
+            infos[:] = _update_all(learners, k_steps)
             lead._timed("sac", tc)
             pending = 0
         bar.update(n)
@@ -614,10 +660,8 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
             if L is not lead:
                 L.timers = lead.timers
             L.after_step(info, t0, s0, bar if L is lead else None)
-    bar.close()
-    wall = time.time() - t0
-    return [{"steps": L.step, "wall_s": wall, **L._row(info, 0.0)} for L, info in zip(learners, infos,
-                                                                                      strict=True)]
+        if pending == 0 or lead.step < r.seed_steps:  # safe point: no SAC updates owed to past steps
+            _stop_if_asked(learners, stop)
 
 
 class MultiSeedTrainer:

@@ -31,8 +31,8 @@ from varp_jax import reward_model as rm
 from varp_jax import sac
 from varp_jax.entropy import knn_distance
 from varp_jax.mjx.envs import EnvState, MJXTask, make_mjx_task, set_state
-from varp_jax.run_io import NonFiniteError
-from varp_jax.train import Resolved, Trainer, _progress, with_labeller
+from varp_jax.run_io import GracefulStop, NonFiniteError
+from varp_jax.train import Resolved, Trainer, _progress, _stop_if_asked, with_labeller
 
 
 class Ring(NamedTuple):
@@ -417,12 +417,22 @@ class MJXTrainer(Trainer):
     def _run(self) -> dict[str, Any]:
         r = self.r
         self.maybe_resume()
-        B, K, T = r.num_envs, self.k_steps, self.task.max_episode_steps
-        per_chunk = B * K
         t0, s0 = time.time(), self.step
         bar = _progress(r.steps, s0, r.run.progress)
         info: dict[str, float] = {}
         events = [r.run.log_every, r.eval_every, r.checkpoint_every]
+        try:
+            with GracefulStop() as stop:  # SIGINT/SIGTERM: checkpoint after the call in flight, stop
+                info = self._loop(t0, s0, bar, events, stop)
+        finally:
+            bar.close()
+        return {"steps": self.step, "wall_s": time.time() - t0, **self._row(info, 0.0)}
+
+    def _loop(self, t0: float, s0: int, bar: Any, events: list[int], stop: GracefulStop) -> dict[str, float]:
+        r = self.r
+        B, K, T = r.num_envs, self.k_steps, self.task.max_episode_steps
+        per_chunk = B * K
+        info: dict[str, float] = {}
         while self.step < r.steps:
             t_ep = (self.step // B) % T  # control step inside the current episode
             left_ep = (T - t_ep) // K
@@ -460,8 +470,8 @@ class MJXTrainer(Trainer):
                 raise NonFiniteError(f"SAC loss is not finite at step {self.step} ({self.out}): {info}")
             bar.update(self.step - prev)
             self.after_step(info, t0, s0, bar, prev=prev)
-        bar.close()
-        return {"steps": self.step, "wall_s": time.time() - t0, **self._row(info, 0.0)}
+            _stop_if_asked([self], stop)
+        return info
 
     def close(self) -> None:
         if self._render_env is not None:
