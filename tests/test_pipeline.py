@@ -414,3 +414,15 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert [e["event"] for e in read_jsonl(out / "events.jsonl")] == ["interrupted", "resumed"]
     steps = [r["step"] for r in read_jsonl(metrics)]
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice
+
+
+def test_reward_epochs_flag_overrides_the_preset(tmp_path: Path) -> None:
+    from varp_jax.train import resolve
+
+    assert resolve(small_cfg(tmp_path / "a", "pebble")).reward_epochs == 3  # the --small preset
+    assert resolve(RunConfig(task="soccer", method="varp")).reward_epochs == 10  # B-Pref MetaWorld
+    assert resolve(small_cfg(tmp_path / "b", "pebble", reward_epochs=50)).reward_epochs == 50
+    cfg = tyro.cli(RunConfig, args=["--task", "cheetah", "--reward-epochs", "7"])
+    assert resolve(cfg).reward_epochs == 7
+    with pytest.raises(SystemExit, match="reward-epochs must be >= 1"):
+        run_cli.check(small_cfg(tmp_path / "c", "pebble", reward_epochs=0))

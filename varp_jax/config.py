@@ -53,6 +53,9 @@ class RunConfig:
     """Queries per feedback session. None: preset."""
     max_feedback: int | None = None
     """Total query budget. None: preset."""
+    reward_epochs: int | None = None
+    """Most reward-model epochs per feedback session (B-Pref reward_update; training stops earlier
+    once its accuracy exceeds 0.97). None: preset (MetaWorld 10, DMC 50, --small 3)."""
     segment: Literal["auto", "window", "episode"] = "auto"
     """Segments shown to the labeller: window (50 steps, PEBBLE) or episode (whole episodes, VARP).
     auto: preset."""

@@ -106,6 +106,8 @@ def resolve(cfg: RunConfig) -> Resolved:
         labeller = "vlm" if cfg.method in vlm_methods and os.environ.get(cfg.api_key_env) else "scripted"
     if labeller == "vlm" and cfg.method not in vlm_methods:
         raise ValueError(f"--labeller vlm needs a VLM method (varp, rlvlmf, vlm-score), not {cfg.method!r}")
+    if cfg.reward_epochs is not None and cfg.reward_epochs < 1:
+        raise ValueError(f"--reward-epochs must be >= 1, got {cfg.reward_epochs}")
     images = p["images"] if labeller == "vlm" else None
     sac_cfg = _sac_config(task, fam)
     r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"))
@@ -139,8 +141,8 @@ def resolve(cfg: RunConfig) -> Resolved:
                     seed_steps=seed_steps, unsup_steps=unsup, images=images,
                     labeller_kind=p["labeller_kind"], eval_every=pick(cfg.eval_every, "eval_every"),
                     checkpoint_every=pick(cfg.checkpoint_every, "checkpoint_every"), sac=sac_cfg,
-                    reward=r_cfg, feedback=fb, reward_epochs=p["reward_epochs"], utd=utd,
-                    backend=cfg.backend)
+                    reward=r_cfg, feedback=fb, reward_epochs=pick(cfg.reward_epochs, "reward_epochs"),
+                    utd=utd, backend=cfg.backend)
 
 
 @jax.jit
