@@ -15,21 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
-from varp_jax.reward_model import PrefBatch, Segments
+from varp_jax.replay import scatter_rows
+from varp_jax.reward_model import PrefBatch, Segments, pad_size
 
 _PAIR_KEYS = ("obs_a", "act_a", "mask_a", "obs_b", "act_b", "mask_b")
 
 
 _BATCH_KEYS = (*_PAIR_KEYS, "label")
-
-
-def _pow2(n: int) -> int:
-    return max(1 << (int(n) - 1).bit_length(), 1)
-
-
-@partial(jax.jit, donate_argnums=0)
-def _scatter_rows(dev: PrefBatch, idx: jax.Array, rows: PrefBatch) -> PrefBatch:
-    return jax.tree.map(lambda x, r: x.at[idx].set(r), dev, rows)
 
 
 @partial(jax.jit, static_argnums=0)
@@ -108,7 +100,7 @@ class PreferenceBuffer:
         n = len(self)
         if n == 0:
             raise ValueError("the preference buffer is empty")
-        size = _pow2(n)  # as reward_model.train pads host arrays: the same run, bit for bit
+        size = pad_size(n)  # as reward_model.train pads host arrays: the same run, bit for bit
         if self._dev is None or self._dev.label.shape[0] != size:
             self._dev = None  # free the old copy before the new one is made
             # column by column, padded on the device: no padded copy of the buffer on the host
@@ -116,10 +108,11 @@ class PreferenceBuffer:
             self._dev = PrefBatch(*cols, (jnp.arange(size) < n).astype(jnp.float32))
         elif self._dirty:
             slots = np.unique(np.asarray(self._dirty, np.int64))
-            k = _pow2(len(slots))  # bucketed so the scatter compiles log2 times, not per session
-            slots = np.concatenate([slots, np.full(k - len(slots), slots[-1])])
-            rows = PrefBatch(*(self.data[c][slots] for c in _BATCH_KEYS), np.ones(k, np.float32))
-            self._dev = _scatter_rows(self._dev, jnp.asarray(slots), rows)
+            pad = pad_size(len(slots)) - len(slots)  # bucketed: the scatter compiles log2 times
+            take = np.concatenate([slots, np.full(pad, slots[-1])])
+            idx = np.concatenate([slots, np.full(pad, size)])  # padding rows land past the end: dropped
+            rows = PrefBatch(*(self.data[c][take] for c in _BATCH_KEYS), np.ones(len(take), np.float32))
+            self._dev = scatter_rows(self._dev, jnp.asarray(idx), rows)
         self._dirty = []
         return self._dev, n
 

@@ -34,9 +34,10 @@ _DEVICE_FIELDS = ("obs", "act", "next_obs", "true_reward", "learned_reward", "te
 
 
 @functools.partial(jax.jit, donate_argnums=(0,))
-def _scatter_rows(dev: dict[str, jax.Array], idx: jax.Array, rows: dict[str, jax.Array]) -> dict:
-    """``dev[k][idx] = rows[k]`` for every field (``dev`` donated); out-of-range ``idx`` is dropped."""
-    return {k: dev[k].at[idx].set(rows[k], mode="drop") for k in dev}
+def scatter_rows(dev: Any, idx: jax.Array, rows: Any) -> Any:
+    """``leaf[idx] = row`` for every leaf of the pytree ``dev`` (donated) and the matching leaf of
+    ``rows``; out-of-range ``idx`` (padding) is dropped. Shared with the preference buffer."""
+    return jax.tree.map(lambda x, r: x.at[idx].set(r, mode="drop"), dev, rows)
 
 
 @functools.partial(jax.jit, static_argnames=("chunk",), donate_argnums=(3,))
@@ -117,7 +118,7 @@ class ReplayBuffer:
             rows = {k: np.zeros((n, *self._host[k].shape[1:]), np.float32) for k in _DEVICE_FIELDS}
             for k in _DEVICE_FIELDS:
                 rows[k][:pending] = self._host[k][idx[:pending]]
-            self._dev = _scatter_rows(self._dev, idx, rows)
+            self._dev = scatter_rows(self._dev, idx, rows)
         self._n_synced = self._n_added
         return self._dev
 
@@ -155,14 +156,13 @@ class ReplayBuffer:
         """Set the learned reward of the rows added since the last :meth:`relabel` / ``label_new``
         to ``reward_fn(obs, act)`` (one jitted call on the device, bucketed sizes). Returns how many
         rows it labelled. Rows added with an explicit ``learned_reward`` are labelled again."""
-        pending = min(self._n_added - self._n_labelled, self._size)
+        pending = self.unlabelled
         if pending <= 0:
             return 0
         dev = self._sync()
         fn = reward_fn if isinstance(reward_fn, Partial) else Partial(reward_fn)
-        n = _bucket(pending)
-        idx = np.full(n, self.capacity, np.int32)  # padding rows are dropped by the scatter
-        idx[:pending] = (self._ptr - pending + np.arange(pending)) % self.capacity
+        idx = np.full(_bucket(pending), self.capacity, np.int32)  # padding rows are dropped by the scatter
+        idx[:pending] = self.recent_indices(pending)
         dev["learned_reward"] = _label_rows(fn, dev["obs"], dev["act"], dev["learned_reward"],
                                             jnp.asarray(idx))
         self._host_reward_stale = True
@@ -180,7 +180,7 @@ class ReplayBuffer:
         if self._host_reward_stale and self._dev is not None:
             pending = min(self._n_added - self._n_synced, self.capacity)
             if pending < self.capacity:
-                keep = (self._ptr - pending + np.arange(pending)) % self.capacity
+                keep = self.recent_indices(pending)
                 newer = self._host["learned_reward"][keep].copy()
                 self._host["learned_reward"][:] = np.asarray(self._dev["learned_reward"])
                 self._host["learned_reward"][keep] = newer

@@ -253,6 +253,12 @@ def _train(state: RewardState, prefs: PrefBatch, n_valid: jax.Array, policy: Seg
     return state, {"epochs": ep, "train_acc": acc, "loss": loss}
 
 
+def pad_size(n: int) -> int:
+    """Rows ``train`` pads ``n`` labelled pairs to: the next power of two (so it compiles log2(N)
+    times as the buffer grows). The preference buffer's device copy uses the same size."""
+    return max(1 << (int(n) - 1).bit_length(), 1)
+
+
 def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Segments | None,
           key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None
           ) -> tuple[RewardState, dict]:
@@ -270,7 +276,7 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Se
     if n == 0:
         return state, {"epochs": 0, "train_acc": float("nan"), "loss": float("nan")}
     if n_valid is None:
-        n_pad = max(1 << (n - 1).bit_length(), 1)
+        n_pad = pad_size(n)
         pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]), np.float32)])
         prefs = PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays))
     else:

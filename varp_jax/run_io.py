@@ -14,6 +14,9 @@ import json
 import os
 import pickle
 import shutil
+import signal
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -59,18 +62,12 @@ class GracefulStop:
         self._old: dict[int, Any] = {}
 
     def __enter__(self) -> GracefulStop:
-        import signal
-        import threading
-
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum: int, frame: Any) -> None:
-        import signal
-        import sys
-
         if self.signame is not None:
             raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping without a checkpoint")
         self.signame = signal.Signals(signum).name
@@ -78,8 +75,6 @@ class GracefulStop:
               f"(send it again to stop at once)", file=sys.stderr, flush=True)
 
     def __exit__(self, *exc: Any) -> None:
-        import signal
-
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
         self._old = {}

@@ -408,9 +408,7 @@ class Trainer:
             self.log.write("eval", {"step": self.step, **self.evaluate()})
             self._timed("eval", tc)
         if self.step // r.checkpoint_every != (self.step - n) // r.checkpoint_every or last:
-            tc = time.perf_counter()
-            self.ckpt.save(self.step, self.jax_state(), self.host_state())
-            self._timed("checkpoint", tc)
+            self.checkpoint_now()
 
     def checkpoint_now(self) -> Path:
         """Write a checkpoint at the current step unless the latest one is already there."""
