@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import Partial
 
-from benchmarks.common import print_table, write_json
+from benchmarks.common import exclusive, print_table, write_json
 from varp_jax import reward_model as rm
 from varp_jax import sac
 from varp_jax.mjx.envs import make_mjx_task
@@ -25,7 +25,7 @@ from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
 
 
-def bench_env(task, b: int, steps: int) -> dict:
+def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
     @jax.jit
     def roll(state, key):
         def body(s, k):
@@ -40,9 +40,10 @@ def bench_env(task, b: int, steps: int) -> dict:
     t0 = time.perf_counter()
     state, r = jax.block_until_ready(roll(state, jax.random.key(1)))
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, r = jax.block_until_ready(roll(state, jax.random.key(2)))
-    dt = time.perf_counter() - t0
+    with exclusive(lock):
+        t0 = time.perf_counter()
+        state, r = jax.block_until_ready(roll(state, jax.random.key(2)))
+        dt = time.perf_counter() - t0
     return {
         "task": task.name,
         "what": "env",
@@ -53,7 +54,7 @@ def bench_env(task, b: int, steps: int) -> dict:
     }
 
 
-def bench_loop(task, b: int, chunks: int, k: int = 50) -> dict:
+def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) -> dict:
     cfg = sac.sac_preset(task.domain)
     n_upd = max(1, round(MJX["utd"] * k * b))
     st = sac.init(jax.random.key(0), task.obs_dim, task.act_dim, cfg)
@@ -66,10 +67,11 @@ def bench_loop(task, b: int, chunks: int, k: int = 50) -> dict:
     carry, _ = run_chunks(task, carry, jnp.asarray(1, jnp.int32), **kw)
     jax.block_until_ready(carry.step)
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    carry, m = run_chunks(task, carry, jnp.asarray(chunks, jnp.int32), **kw)
-    jax.block_until_ready(carry.step)
-    dt = time.perf_counter() - t0
+    with exclusive(lock):
+        t0 = time.perf_counter()
+        carry, m = run_chunks(task, carry, jnp.asarray(chunks, jnp.int32), **kw)
+        jax.block_until_ready(carry.step)
+        dt = time.perf_counter() - t0
     steps = chunks * k * b
     return {
         "task": task.name,
@@ -89,6 +91,10 @@ def main() -> None:
     p.add_argument("--tasks", nargs="*", default=["walker", "cheetah"])
     p.add_argument("--envs", type=int, nargs="*", default=None)
     p.add_argument("--no-loop", action="store_true", help="environment steps only")
+    p.add_argument("--lock", default=None,
+                   help="a lock file shared by benchmarks started side by side: they compile in "
+                        "parallel and time one at a time")
+    p.add_argument("--name", default="bench_mjx", help="JSON file name under runs/benchmarks/")
     args = p.parse_args()
     envs = args.envs or ([1024, 4096] if args.full else [8, 32])
     steps = 200 if args.full else 20
@@ -96,13 +102,14 @@ def main() -> None:
     for name in args.tasks:
         task = make_mjx_task(name)
         for b in envs:
-            rows.append(bench_env(task, b, steps))
+            rows.append(bench_env(task, b, steps, lock=args.lock))
             print_table(rows[-1:])
-            write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])  # after each row
+            write_json(args.name, rows, full=args.full, utd=MJX["utd"])  # after each row
             if not args.no_loop:
-                rows.append(bench_loop(task, b, chunks=2 if args.full else 1, k=50 if args.full else 5))
+                rows.append(bench_loop(task, b, chunks=2 if args.full else 1, k=50 if args.full else 5,
+                                       lock=args.lock))
                 print_table(rows[-1:])
-                write_json("bench_mjx", rows, full=args.full, utd=MJX["utd"])
+                write_json(args.name, rows, full=args.full, utd=MJX["utd"])
     print_table(rows)
 
 

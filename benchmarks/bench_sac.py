@@ -2,7 +2,8 @@
 
 ``python -m benchmarks.bench_sac`` (tiny nets, < 1 min on 2 CPU cores) or ``--full`` (MetaWorld
 3x256 / batch 512, obs 39, act 4 and DMC walker 2x1024 / batch 1024, obs 24, act 6; K = 1, 10, 100,
-1000). ``--ks`` overrides the K list. Also times what ``--seeds`` runs per fused call and per policy
+1000). ``--ks`` overrides the K list; ``--unroll 1 4 16`` also times ``update_many`` with
+``SACConfig.scan_unroll`` > 1. Also times what ``--seeds`` runs per fused call and per policy
 call for 1 and 5 seeds (one device: each seed samples from its own buffer; the policy of all seeds in
 one dispatch). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
 """
@@ -32,7 +33,7 @@ def _data(key: jax.Array, obs_dim: int, act_dim: int, capacity: int) -> sac.Repl
 
 
 def bench_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, ks: list[int],
-                  repeats: int) -> list[dict]:
+                  repeats: int, unrolls: tuple[int, ...] = (1,)) -> list[dict]:
     data = _data(jax.random.key(0), obs_dim, act_dim, capacity=100_000)
     state = sac.init(jax.random.key(1), obs_dim, act_dim, cfg)
     key = jax.random.key(2)
@@ -52,14 +53,19 @@ def bench_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, ks:
     t = timeit(single_steps, repeats=repeats)
     rows.append({"setting": name, "mode": "sample+update x K calls", "K": k_base,
                  "ms_per_update": 1e3 * t / k_base, "updates_per_s": k_base / t})
-    for k in ks:
-        def fused(k: int = k) -> None:
-            s, _ = sac.update_many(holder["state"], data, key, cfg, num_steps=k)
-            holder["state"] = jax.block_until_ready(s)
+    for u in unrolls:
+        c = dataclasses.replace(cfg, scan_unroll=u)
+        for k in ks:
+            if u > 1 and k < u:
+                continue
 
-        t = timeit(fused, repeats=repeats)
-        rows.append({"setting": name, "mode": "update_many", "K": k, "ms_per_update": 1e3 * t / k,
-                     "updates_per_s": k / t})
+            def fused(k: int = k, c: sac.SACConfig = c) -> None:
+                s, _ = sac.update_many(holder["state"], data, key, c, num_steps=k)
+                holder["state"] = jax.block_until_ready(s)
+
+            t = timeit(fused, repeats=repeats)
+            rows.append({"setting": name, "mode": "update_many" + (f" unroll {u}" if u > 1 else ""), "K": k,
+                         "ms_per_update": 1e3 * t / k, "updates_per_s": k / t})
     return rows
 
 
@@ -112,6 +118,9 @@ def main() -> None:
     p.add_argument("--full", action="store_true", help="real network/batch sizes, K up to 1000")
     p.add_argument("--ks", type=int, nargs="*", default=None, help="fused step counts K")
     p.add_argument("--settings", nargs="*", default=None, help="subset of setting names")
+    p.add_argument("--unroll", type=int, nargs="*", default=[1],
+                   help="SACConfig.scan_unroll values to time (each K >= the value)")
+    p.add_argument("--no-seeds", action="store_true", help="skip the 1-vs-5-seeds table")
     args = p.parse_args()
     if args.full:
         settings = {"metaworld": (sac.sac_preset("metaworld"), 39, 4),
@@ -125,12 +134,13 @@ def main() -> None:
     for name, (cfg, o, a) in settings.items():
         if args.settings and name not in args.settings:
             continue
-        rows += bench_setting(name, cfg, o, a, ks, repeats)
+        rows += bench_setting(name, cfg, o, a, ks, repeats, tuple(args.unroll))
         print_table(rows, "SAC updates/s (best of repeats, after warm-up)")
     name, (cfg, o, a) = next(iter(settings.items()))
-    seeds = bench_seeds(cfg, o, a, [1, 5], k=100 if args.full else 10,
-                        capacity=1_000_000 if args.full else 10_000)
-    print_table(seeds, f"--seeds on one device ({name} sizes, 16 envs per seed)")
+    seeds = [] if args.no_seeds else bench_seeds(cfg, o, a, [1, 5], k=100 if args.full else 10,
+                                                 capacity=1_000_000 if args.full else 10_000)
+    if seeds:
+        print_table(seeds, f"--seeds on one device ({name} sizes, 16 envs per seed)")
     write_json("bench_sac", rows, full=args.full, seeds=seeds)
 
 

@@ -5,11 +5,13 @@ Benchmarks measure and print; they never assert a time.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +60,22 @@ def timeit(fn: Callable[[], Any], *, repeats: int = 3, warmup: int = 1) -> float
         fn()
         best = min(best, time.perf_counter() - t0)
     return best
+
+
+@contextlib.contextmanager
+def exclusive(lock_path: str | os.PathLike | None) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path`` (nothing when ``None``). Benchmarks started side
+    by side on one machine compile in parallel and take turns only for their timed sections, so no
+    timing shares the accelerator with another benchmark."""
+    if lock_path is None:
+        yield
+        return
+    with open(lock_path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def print_table(rows: list[dict[str, Any]], title: str = "") -> None:

@@ -58,3 +58,18 @@ def test_failure_is_reported(tmp_path):
                           timeout=300)
     assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "FAILED" in proc.stdout
+
+
+def test_exclusive_lock_blocks_a_second_holder(tmp_path):
+    import fcntl
+
+    from benchmarks.common import exclusive
+
+    lock = tmp_path / "bench.lock"
+    with exclusive(lock):
+        with open(lock, "a") as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with open(lock, "a") as other:  # released on exit
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with exclusive(None):  # no lock file: a no-op
+        pass

@@ -149,6 +149,17 @@ def test_scan_equals_loop_and_samples_valid_rows():
     assert int(idx.max()) < 40 and int(idx.min()) == 0
 
 
+def test_unrolled_scan_gives_the_same_updates():
+    data, key = _data(jax.random.key(0)), jax.random.key(1)
+    state = sac.init(jax.random.key(2), OBS, ACT, CFG)
+    plain, _ = sac.update_many(_copy(state), data, key, CFG, num_steps=6)
+    for unroll in (4, 6):  # 4 does not divide 6: the remainder steps run too
+        unrolled, _ = sac.update_many(_copy(state), data, key, dataclasses.replace(CFG, scan_unroll=unroll),
+                                      num_steps=6)
+        assert int(unrolled.step) == 6
+        _assert_tree_close(unrolled, plain)
+
+
 def test_update_many_compiles_once():
     data, state = _data(jax.random.key(0)), sac.init(jax.random.key(1), OBS, ACT, CFG)
     state, _ = sac.update_many(state, data, jax.random.key(2), CFG, num_steps=3)

@@ -41,6 +41,8 @@ class SACConfig:
         log_std_min: lower bound of the actor's log-std (tanh rescaled into [min, max]).
         log_std_max: upper bound of the actor's log-std.
         target_entropy: entropy target of the temperature update; ``None`` means ``-act_dim``.
+        scan_unroll: ``lax.scan`` unroll factor of ``update_many`` (speed only: the same updates,
+            equal up to float rounding; ``benchmarks.bench_sac --unroll`` measures it).
     """
 
     hidden: tuple[int, ...] = (256, 256, 256)
@@ -56,6 +58,7 @@ class SACConfig:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     target_entropy: float | None = None
+    scan_unroll: int = 1
 
     @classmethod
     def metaworld(cls) -> SACConfig:
@@ -258,8 +261,11 @@ def _update(state: SACState, batch: Batch, key: jax.Array, cfg: SACConfig) -> tu
     def no_actor_step(s: SACState) -> tuple[dict, optax.OptState, jax.Array, optax.OptState, jax.Array]:
         return s.actor_params, s.actor_opt, s.log_alpha, s.alpha_opt, jnp.zeros((), jnp.float32)
 
-    actor_params, actor_opt, log_alpha, alpha_opt, a_loss = jax.lax.cond(
-        step % cfg.actor_update_freq == 0, actor_step, no_actor_step, state)
+    if cfg.actor_update_freq == 1:  # static: no conditional (XLA:GPU picks a cond's branch on the host)
+        actor_params, actor_opt, log_alpha, alpha_opt, a_loss = actor_step(state)
+    else:
+        actor_params, actor_opt, log_alpha, alpha_opt, a_loss = jax.lax.cond(
+            step % cfg.actor_update_freq == 0, actor_step, no_actor_step, state)
 
     tau = jnp.where(step % cfg.target_update_freq == 0, cfg.tau, 0.0)
     target_params = optax.incremental_update(critic_params, state.target_critic_params, tau)
@@ -301,7 +307,8 @@ def update_many_fn(state: SACState, data: ReplayData, key: jax.Array, cfg: SACCo
     """Un-jitted ``update_many`` (to wrap in your own ``jit``/``vmap``). Step ``i`` uses
     ``jax.random.split(key, num_steps)[i]``; metrics are means over the steps."""
     keys = jax.random.split(key, num_steps)
-    state, metrics = jax.lax.scan(lambda s, k: _sample_and_update(s, data, k, cfg), state, keys)
+    state, metrics = jax.lax.scan(lambda s, k: _sample_and_update(s, data, k, cfg), state, keys,
+                                  unroll=max(1, min(cfg.scan_unroll, num_steps)))
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 
