@@ -168,3 +168,37 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     assert summary["steps"] == 8000
     # the entropy and learned-reward phases, and the resumed run, use one compiled loop
     assert mjx_loop._run_chunks._cache_size() - compiled <= 1
+
+
+def _ring(L: int, B: int, d: int, key: jax.Array) -> mjx_loop.Ring:
+    k = jax.random.split(key, 2)
+    z = jnp.zeros((L, B))
+    return mjx_loop.Ring(jax.random.normal(k[0], (L, B, d)), jnp.zeros((L, B, 6)),
+                         jax.random.normal(k[1], (L, B, d)), z, z, jnp.asarray(0, jnp.int32),
+                         jnp.asarray(L, jnp.int32))
+
+
+def test_entropy_relabel_in_blocks_equals_one_pass(monkeypatch):
+    from varp_jax.entropy import knn_distance
+
+    ring, key = _ring(64, 128, 24, jax.random.key(0)), jax.random.key(1)
+    monkeypatch.setattr(mjx_loop, "ENTROPY_BLOCK", 1000)  # does not divide the 8192 rows: a padded block
+    got = jax.jit(mjx_loop._entropy_relabel)(ring, key).reward
+    data = mjx_loop._ring_data(ring, True)
+    idx = jax.random.randint(jax.random.split(key)[0], (10_000,), 0, data.size)
+    full = data.next_obs[idx]
+    want = knn_distance(data.next_obs, full, k=5) / jnp.std(knn_distance(full[:2048], full, k=5))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want).reshape(64, 128), rtol=1e-6)
+
+
+def test_entropy_relabel_memory_stays_small_at_1m_rows():
+    """A 1M-row ring (1024 envs) must not need one [1M, 4096] distance tile (33 GB before blocking)."""
+    L, B, d = 1_000_000 // 1024, 1024, 24
+    f = jax.ShapeDtypeStruct
+    shapes = mjx_loop.Ring(f((L, B, d), jnp.float32), f((L, B, 6), jnp.float32), f((L, B, d), jnp.float32),
+                       f((L, B), jnp.float32), f((L, B), jnp.float32), f((), jnp.int32), f((), jnp.int32))
+    compiled = jax.jit(mjx_loop._entropy_relabel).lower(shapes, jax.random.key(0)).compile()
+    mem = compiled.memory_analysis()
+    if mem is None:
+        pytest.skip("this backend reports no memory analysis")
+    assert mem.temp_size_in_bytes < 2e9, mem.temp_size_in_bytes

@@ -168,8 +168,15 @@ def _entropy_relabel(ring: Ring, key: jax.Array) -> Ring:
     idx = jax.random.randint(k1, (10_000,), 0, jnp.maximum(data.size, 1))
     full = data.next_obs[idx]
     scale = jnp.maximum(jnp.std(knn_distance(full[:2048], full, k=5)), 1e-8)
-    ent = knn_distance(data.next_obs, full, k=5) / scale
+    q = data.next_obs  # the whole ring in blocks: one [N, 4096] distance tile is N * 32 kB (33 GB at 1M)
+    n, blk = q.shape[0], min(ENTROPY_BLOCK, q.shape[0])
+    nb = -(-n // blk)
+    blocks = jnp.pad(q, ((0, nb * blk - n), (0, 0))).reshape(nb, blk, q.shape[1])
+    ent = jax.lax.map(lambda x: knn_distance(x, full, k=5), blocks).reshape(-1)[:n] / scale
     return ring._replace(reward=ent.reshape(ring.reward.shape))
+
+
+ENTROPY_BLOCK = 8192  # ring rows per k-NN block of the entropy relabel (temp memory ~ 8192 x 4102 x 4 B)
 
 
 PHASES = ("true", "learned", "entropy")  # which reward the SAC updates of a chunk learn from
