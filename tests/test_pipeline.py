@@ -426,3 +426,16 @@ def test_reward_epochs_flag_overrides_the_preset(tmp_path: Path) -> None:
     assert resolve(cfg).reward_epochs == 7
     with pytest.raises(SystemExit, match="reward-epochs must be >= 1"):
         run_cli.check(small_cfg(tmp_path / "c", "pebble", reward_epochs=0))
+
+
+def test_pool_workers_default_and_flag(tmp_path: Path, monkeypatch) -> None:
+    from varp_jax.train import pool_workers, resolve
+
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    r = resolve(RunConfig(task="walker", method="sac", num_envs=128))
+    assert pool_workers(r, 128) == 4  # one per core, not 128 processes
+    assert pool_workers(r, 3) == 3  # never more workers than environments
+    r = resolve(RunConfig(task="walker", method="sac", num_envs=16, num_workers=8))
+    assert pool_workers(r, 16) == 8 and pool_workers(r, 5) == 5
+    with pytest.raises(SystemExit, match="num-workers must be >= 1"):
+        run_cli.check(small_cfg(tmp_path / "c", "pebble", num_workers=0))

@@ -42,7 +42,10 @@ class RunConfig:
     resume: bool = False
     """Continue the run in --out from its latest checkpoint (labels already paid for are reused)."""
     num_envs: int | None = None
-    """Parallel environments (worker processes). None: preset."""
+    """Parallel environments. None: preset."""
+    num_workers: int | None = None
+    """Worker processes that step the environments (each steps its share in turn). None: one per
+    environment, at most the machine's CPU cores (``--seeds`` counts every seed's environments)."""
     seed_steps: int | None = None
     """Steps of uniformly random actions at the start (B-Pref num_seed_steps). None: preset."""
     unsup_steps: int | None = None

@@ -134,6 +134,8 @@ def resolve(cfg: RunConfig) -> Resolved:
     num_envs = backend["num_envs"] if cfg.num_envs is None else cfg.num_envs
     if utd <= 0:
         raise ValueError(f"--utd must be > 0, got {utd}")
+    if cfg.num_workers is not None and cfg.num_workers < 1:
+        raise ValueError(f"--num-workers must be >= 1, got {cfg.num_workers}")
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
@@ -458,9 +460,16 @@ def env_seeds(r: Resolved) -> list[int]:
     return [r.run.seed * 10_000 + i for i in range(r.num_envs)]
 
 
+def pool_workers(r: Resolved, total_envs: int) -> int:
+    """``--num-workers``, else one worker per environment up to the machine's cores."""
+    if r.run.num_workers is not None:
+        return min(r.run.num_workers, total_envs)
+    return max(1, min(total_envs, os.cpu_count() or 1))
+
+
 def _make_pool(rs: list[Resolved]) -> EnvPool:
-    r = rs[0]
-    return EnvPool(r.task, r.num_envs * len(rs), seed=[x for q in rs for x in env_seeds(q)],
+    r, n = rs[0], rs[0].num_envs * len(rs)
+    return EnvPool(r.task, n, seed=[x for q in rs for x in env_seeds(q)], num_workers=pool_workers(r, n),
                    render_final=r.images is not None, width=r.run.image_size, height=r.run.image_size)
 
 
