@@ -261,7 +261,7 @@ def _update(state: SACState, batch: Batch, key: jax.Array, cfg: SACConfig) -> tu
     def no_actor_step(s: SACState) -> tuple[dict, optax.OptState, jax.Array, optax.OptState, jax.Array]:
         return s.actor_params, s.actor_opt, s.log_alpha, s.alpha_opt, jnp.zeros((), jnp.float32)
 
-    if cfg.actor_update_freq == 1:  # static: no conditional (XLA:GPU usually reads a cond's predicate on the host)
+    if cfg.actor_update_freq == 1:  # static: no cond (XLA:GPU usually reads its predicate on the host)
         actor_params, actor_opt, log_alpha, alpha_opt, a_loss = actor_step(state)
     else:
         actor_params, actor_opt, log_alpha, alpha_opt, a_loss = jax.lax.cond(
