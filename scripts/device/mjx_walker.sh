@@ -1,0 +1,29 @@
+# bash scripts/device/mjx_walker.sh [SECONDS]: MJX benches at 1024/4096 envs (compile side by side, time
+# one at a time), the 1M-step MJX walker run, then MJX vs CPU-backend SAC at the same settings.
+T00=$(date +%s); source scripts/device/pre.sh
+LIM=${1:-575}
+left() { echo $(( T00 + ${1:-$LIM} - $(date +%s) )); }
+cat $OUT/gpu.txt
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+T0=$(date +%s)
+for t in walker cheetah; do for b in 1024 4096; do
+  timeout $(( LIM * 40 / 100 )) python3 -m benchmarks.bench_mjx --tasks $t --envs $b --lock /tmp/bench.lock --name bench_mjx_${t}_$b > $OUT/bench_mjx_${t}_$b.log 2>&1 & P="$P $!"
+done; done
+wait $P; P=""; echo "benches wall $(( $(date +%s) - T0 )) s"
+for f in $OUT/bench_mjx_*.log; do tail -3 $f; done
+cp runs/benchmarks/*.json $OUT/ 2>/dev/null
+unset XLA_PYTHON_CLIENT_PREALLOCATE
+memlog $OUT/mem_mjx.txt; M=$!
+T0=$(date +%s)
+timeout $(( $(left) * 70 / 100 > 30 ? $(left) * 70 / 100 : 30 )) python3 -m experiments.run --task walker --backend mjx --steps 1000000 --log-every 10000 --out runs/walker-mjx-varp-s0 --resume > $OUT/walker_mjx.log 2>&1
+echo "mjx walker varp rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker_mjx.log
+kill $M; save runs/walker-mjx-varp-s0 walker_mjx_varp
+tr '\r' '\n' < $OUT/walker_mjx.log | grep -v "^ *$" | tail -4
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+T0=$(date +%s)
+(timeout $(left) python3 -m experiments.run --task walker --backend mjx --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_mjx_sac.log) & P="$P $!"
+(timeout $(left) python3 -m experiments.run --task walker --method sac --steps 500000 --num-envs 128 --utd 0.0625 --out runs/walker-cpu128-sac-s0 --resume > $OUT/walker_cpu128_sac.log 2>&1; echo "cpu128 sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_cpu128_sac.log) & P="$P $!"
+wait $P; P=""
+save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
+tail -1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -1 runs/walker-*-sac-s0/eval.jsonl
+kill $(jobs -p) 2>/dev/null; true
