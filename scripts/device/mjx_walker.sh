@@ -4,14 +4,7 @@ T00=$(date +%s); source scripts/device/pre.sh
 LIM=${1:-575}
 left() { echo $(( T00 + ${1:-$LIM} - $(date +%s) )); }
 cat $OUT/gpu.txt
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
-T0=$(date +%s)
-for t in walker cheetah; do for b in 1024 4096; do
-  timeout $(( LIM * 40 / 100 )) python3 -m benchmarks.bench_mjx --tasks $t --envs $b --lock /tmp/bench.lock --name bench_mjx_${t}_$b > $OUT/bench_mjx_${t}_$b.log 2>&1 & P="$P $!"
-done; done
-wait $P; P=""; echo "benches wall $(( $(date +%s) - T0 )) s"
-for f in $OUT/bench_mjx_*.log; do tail -3 $f; done
-cp runs/benchmarks/*.json $OUT/ 2>/dev/null
+mjx_benches $(( LIM * 40 / 100 ))
 unset XLA_PYTHON_CLIENT_PREALLOCATE
 memlog $OUT/mem_mjx.txt; M=$!
 T0=$(date +%s)

@@ -17,6 +17,17 @@ memlog() {  # memlog FILE: machine-wide used MB and the sum of python RSS MB eve
 save() {  # save RUN_DIR NAME: the run's logs (not its checkpoints) into $OUT
   mkdir -p "$OUT/$2"; cp "$1"/*.json* "$OUT/$2/" 2>/dev/null; du -sh "$1"/checkpoints > "$OUT/$2/ckpt_size.txt" 2>/dev/null
 }
+mjx_benches() {  # mjx_benches SECONDS: bench_mjx for walker and cheetah at 1024 and 4096 envs, side by side
+  # (they compile in parallel and take turns for their timed sections), each under SECONDS
+  local t b pids="" t0=$(date +%s)
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  for t in walker cheetah; do for b in 1024 4096; do
+    timeout "$1" python3 -m benchmarks.bench_mjx --tasks $t --envs $b --lock /tmp/bench.lock --name bench_mjx_${t}_$b > $OUT/bench_mjx_${t}_$b.log 2>&1 & pids="$pids $!"
+  done; done
+  wait $pids; echo "benches wall $(( $(date +%s) - t0 )) s"
+  for f in $OUT/bench_mjx_*.log; do tail -3 $f; done
+  cp runs/benchmarks/*.json $OUT/ 2>/dev/null
+}
 syncer() {  # every 20 s: every run's logs into $OUT/<run name> (so a call cut short still returns them)
   while true; do sleep 20; for d in runs/*/; do [ -f "$d/config.json" ] && save "$d" "$(basename $d)"; done; done &
 }
