@@ -193,10 +193,7 @@ def test_entropy_relabel_in_blocks_equals_one_pass(monkeypatch):
 
 def test_entropy_relabel_memory_stays_small_at_1m_rows():
     """A 1M-row ring (1024 envs) must not need one [1M, 4096] distance tile (33 GB before blocking)."""
-    L, B, d = 1_000_000 // 1024, 1024, 24
-    f = jax.ShapeDtypeStruct
-    shapes = mjx_loop.Ring(f((L, B, d), jnp.float32), f((L, B, 6), jnp.float32), f((L, B, d), jnp.float32),
-                       f((L, B), jnp.float32), f((L, B), jnp.float32), f((), jnp.int32), f((), jnp.int32))
+    shapes = jax.eval_shape(lambda: _ring(1_000_000 // 1024, 1024, 24, jax.random.key(0)))  # no allocation
     compiled = jax.jit(mjx_loop._entropy_relabel).lower(shapes, jax.random.key(0)).compile()
     mem = compiled.memory_analysis()
     if mem is None:
