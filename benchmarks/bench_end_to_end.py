@@ -4,7 +4,11 @@ Runs ``experiments.run`` (``varp_jax.train.Trainer``) with the scripted teacher 
 preferences, no API calls) once per task, each in its own subprocess so compile caches and memory
 never mix. Quick default: ``--small`` nets for 2,000 steps on cheetah and soccer (about a minute on
 2 CPU cores); ``--full``: the real presets of every paper task (drawer-open, soccer, sweep-into,
-walker, cheetah) for 100,000 steps. ``--tasks``, ``--steps``, ``--method`` override.
+walker, cheetah) for 100,000 steps. ``--tasks``, ``--steps``, ``--method`` override. ``--modes``
+runs each task once per way of acting and updating (``device``: the policy acts on JAX's default
+device and every SAC call is waited for; ``host``: a CPU copy of the policy acts; ``async``: host actor
+and SAC calls left running while the next pool steps are collected; ``auto``: the run's default), so
+one command gives their ratios on one machine.
 
 Per task it reports the loop's ``steps_per_s`` (the trainer's own figure from its last metrics row:
 steps since the loop started over wall time, so start-up is excluded), the subprocess wall time
@@ -33,17 +37,19 @@ from benchmarks.common import print_table, write_json
 
 PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
 STAGES = ("act", "env", "store", "sac", "feedback", "eval", "checkpoint")
+MODES = {"auto": dict(host_actor=None), "device": dict(host_actor=False), "host": dict(host_actor=True),
+         "async": dict(host_actor=True, async_updates=True)}
 
 
 def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, run_dir: str,
-           result: str) -> None:
+           result: str, mode: str = "auto") -> None:
     """Run one training in this process and write what the parent reports to ``result``."""
     from experiments.run import main as run_main
     from varp_jax.config import RunConfig
 
     cfg = RunConfig(task=task, method=method, labeller="scripted", steps=steps, small=small,
                     out=run_dir, progress=False, eval_episodes=eval_episodes,
-                    log_every=max(steps // 4, 1))
+                    log_every=max(steps // 4, 1), **MODES[mode])
     t0 = time.perf_counter()
     summary = run_main(cfg)
     wall = time.perf_counter() - t0
@@ -55,16 +61,17 @@ def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, 
     Path(result).write_text(json.dumps({
         "summary": summary, "last_metrics": rows[-1] if rows else {}, "wall_s": wall,
         "num_envs": config.get("num_envs"), "task": config.get("task"),
+        "host_actor": config.get("host_actor"),
         "rss_self_mb": self_kb / 1024, "rss_max_child_mb": child_kb / 1024}, default=str))
 
 
 def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int,
-             work: Path) -> dict[str, Any]:
-    run_dir, result = work / f"{task}-run", work / f"{task}.json"
+             work: Path, mode: str = "auto") -> dict[str, Any]:
+    run_dir, result = work / f"{task}-{mode}-run", work / f"{task}-{mode}.json"
     shutil.rmtree(run_dir, ignore_errors=True)  # a --keep rerun starts a fresh run, not a resume
     cmd = [sys.executable, "-m", "benchmarks.bench_end_to_end", "--child", task, "--method", method,
            "--steps", str(steps), "--eval-episodes", str(eval_episodes), "--run-dir", str(run_dir),
-           "--result", str(result)] + (["--small"] if small else [])
+           "--result", str(result), "--modes", mode] + (["--small"] if small else [])
     print(f"-- {task}: {' '.join(cmd[1:])}", flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd)
@@ -74,7 +81,8 @@ def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int
     res = json.loads(result.read_text())
     summ, last = res["summary"], res["last_metrics"]
     loop_wall = float(summ.get("wall_s", 0.0)) or 1e-9
-    row: dict[str, Any] = {"task": res["task"], "method": method, "small": small, "steps": summ["steps"],
+    row: dict[str, Any] = {"task": res["task"], "mode": mode, "method": method, "small": small,
+                           "steps": summ["steps"], "host_actor": res.get("host_actor"),
                            "num_envs": res["num_envs"], "steps_per_s": float(last.get("steps_per_s", 0.0)),
                            "loop_wall_s": loop_wall, "process_wall_s": process_wall}
     for s in STAGES:
@@ -96,6 +104,8 @@ def main() -> None:
     p.add_argument("--method", default="varp", help="varp, pebble, rlvlmf, ... (scripted teacher)")
     p.add_argument("--small", action="store_true", default=None, help="tiny nets (default unless --full)")
     p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--modes", nargs="*", default=["auto"], choices=list(MODES),
+                   help="ways of acting/updating to run each task with (see the module docstring)")
     p.add_argument("--out", default="runs/benchmarks", help="directory of bench_end_to_end.json")
     p.add_argument("--keep", action="store_true", help="keep the run directories (under --out)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -106,25 +116,26 @@ def main() -> None:
     steps = args.steps or (100_000 if args.full else 2_000)
     episodes = args.eval_episodes or (10 if args.full else 1)
     if args.child:
-        _child(args.child, args.method, steps, small, episodes, args.run_dir, args.result)
+        _child(args.child, args.method, steps, small, episodes, args.run_dir, args.result, args.modes[0])
         return
     tasks = args.tasks or (list(PAPER_TASKS) if args.full else ["cheetah", "soccer"])
     Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.keep:
         work = Path(args.out) / "end_to_end_runs"
         work.mkdir(exist_ok=True)
-        rows = [run_task(t, args.method, steps, small, episodes, work) for t in tasks]
+        rows = [run_task(t, args.method, steps, small, episodes, work, m) for t in tasks for m in args.modes]
     else:
         with tempfile.TemporaryDirectory(prefix="varp_e2e_") as tmp:
-            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp)) for t in tasks]
-    brief = [{k: r[k] for k in ("task", "num_envs", "steps", "steps_per_s", "process_wall_s")}
+            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp), m)
+                    for t in tasks for m in args.modes]
+    brief = [{k: r[k] for k in ("task", "mode", "num_envs", "steps", "steps_per_s", "process_wall_s")}
              | {f"%{s}": r[f"pct_{s}"] for s in (*STAGES, "other")}
              | {"peak_rss_mb": r["rss_peak_mb"]} for r in rows]
     print_table(brief, f"whole loop, method {args.method}, scripted teacher, "
                        f"{'--small' if small else 'real presets'}, {steps:,} steps "
                        f"(stage shares in % of the loop's wall time)")
     write_json("bench_end_to_end", rows, out_dir=args.out, full=args.full, method=args.method,
-               small=small, steps=steps)
+               small=small, steps=steps, modes=args.modes)
 
 
 if __name__ == "__main__":

@@ -69,6 +69,15 @@ class RunConfig:
     (thousands of environments: fewer, larger-batch-per-step updates; ours)."""
     update_every: int = 50
     """Pool steps between fused SAC calls (each call runs update_every * num_envs * utd steps in one scan)."""
+    host_actor: bool | None = None
+    """Act with a copy of the policy on the host CPU, refreshed after every SAC call, so that a pool
+    step never waits on the accelerator. The same policy; its sampling noise comes from a key stream
+    of its own. None: on when JAX's default device is not the CPU."""
+    async_updates: bool = False
+    """Let each fused SAC call run on the device while the next update_every pool steps are collected
+    (useful with the host actor): those steps act with the policy of the call before, so the policy lags
+    the data by one more call (at most 2 * update_every pool steps instead of update_every). The
+    updates and the data they see are unchanged. Off: B-Pref's order, no extra lag."""
     eval_every: int | None = None
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10

@@ -74,6 +74,7 @@ class Resolved:
     reward_epochs: int
     utd: float = 1.0
     backend: str = "cpu"
+    host_actor: bool = False
 
     def to_json(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self), default=str))
@@ -136,6 +137,9 @@ def resolve(cfg: RunConfig) -> Resolved:
         raise ValueError(f"--utd must be > 0, got {utd}")
     if cfg.num_workers is not None and cfg.num_workers < 1:
         raise ValueError(f"--num-workers must be >= 1, got {cfg.num_workers}")
+    host_actor = (jax.default_backend() != "cpu") if cfg.host_actor is None else cfg.host_actor
+    if cfg.backend == "mjx":
+        host_actor = False  # the MJX loop acts inside its own device call
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
@@ -144,7 +148,7 @@ def resolve(cfg: RunConfig) -> Resolved:
                     labeller_kind=p["labeller_kind"], eval_every=pick(cfg.eval_every, "eval_every"),
                     checkpoint_every=pick(cfg.checkpoint_every, "checkpoint_every"), sac=sac_cfg,
                     reward=r_cfg, feedback=fb, reward_epochs=pick(cfg.reward_epochs, "reward_epochs"),
-                    utd=utd, backend=cfg.backend)
+                    utd=utd, backend=cfg.backend, host_actor=host_actor)
 
 
 @jax.jit
@@ -181,6 +185,9 @@ class Trainer:
         self.reward_state = rm.init(k2, d, a, r.reward)
         self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
         self._init_host_side(labeller)
+        if r.host_actor:  # the host actor's own key stream (its sampling noise), on the CPU
+            self.act_key = jax.device_put(jax.random.fold_in(jax.random.PRNGKey(r.run.seed), 1), _host())
+            self._refresh_host_actor()
 
     def _init_host_side(self, labeller: Any, store_size: int = 100) -> None:
         """Preference data, schedule, RNG streams, counters, labeller, reward-model functions, logs
@@ -208,6 +215,11 @@ class Trainer:
         self._eval_pool: EnvPool | None = None
         self._eval_obs: np.ndarray | None = None
         self.timers: dict[str, float] = {}
+        self.sac_info: dict[str, float] = {}  # the losses of the last SAC call that was checked
+        self._sac_pending: Any = None  # the metrics of a SAC call still on the device (not checked)
+        self.act_key: jax.Array | None = None  # host actor only
+        self.actor_host: Any = None  # host actor only: the CPU copy of the policy's parameters
+        self.actor_host_step = 0
 
     # ------------------------------------------------------------------ state for checkpoints
     def jax_state(self) -> dict[str, Any]:
@@ -222,13 +234,18 @@ class Trainer:
         self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
         self.replay.load_state_dict(host["replay"])
         self._load_host_side(host)
+        if self.r.host_actor:
+            if host.get("act_key") is not None:  # absent when the run was written without the host actor
+                self.act_key = jax.device_put(np.asarray(host["act_key"]), _host())
+            self._refresh_host_actor()
 
     def _host_side_state(self) -> dict[str, Any]:
         """What :meth:`_init_host_side` set up, as it stands (for checkpoints)."""
         return {"step": self.step, "episodes": self.episodes, "store": self.store.state_dict(),
                 "prefs": self.prefs.state_dict(copy=False), "schedule": self.schedule.state_dict(),
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
-                "recent": self.recent[-100:]}
+                "recent": self._recent_on_host()[-100:],
+                "act_key": None if self.act_key is None else np.asarray(self.act_key)}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
         self.step, self.episodes = int(host["step"]), int(host["episodes"])
@@ -239,6 +256,32 @@ class Trainer:
         if "metrics_rng" in host:  # absent in checkpoints written before it existed
             self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
+
+    def _recent_on_host(self) -> list[dict[str, Any]]:
+        """``recent`` with the learned returns (device scalars until needed, so that an episode's end
+        does not wait for the device) as floats."""
+        for e in self.recent:
+            e["learned_return"] = float(e["learned_return"])
+        return self.recent
+
+    def _refresh_host_actor(self) -> None:
+        """The host actor's parameters <- the current policy's (waits for the SAC call that made them)."""
+        if self.r.host_actor:
+            # a copy even where the host IS the default device: SAC calls donate their state
+            self.actor_host = jax.device_put(self.sac_state.actor_params, _host(), may_alias=False)
+            self.actor_host_step = int(self.sac_state.step)  # the SAC updates the host actor has seen
+
+    def collect_updates(self) -> None:
+        """Wait for the SAC call still on the device (if any), check its losses (a non-finite one
+        stops the run) and bring the host actor up to date."""
+        m, self._sac_pending = self._sac_pending, None
+        if m is None:
+            return
+        info = {k: float(v) for k, v in m._asdict().items()}
+        if not all(np.isfinite(v) for v in info.values()):
+            raise NonFiniteError(f"SAC loss is not finite at step {self.step} ({self.out}): {info}")
+        self.sac_info = info
+        self._refresh_host_actor()
 
     def _timed(self, name: str, t0: float) -> None:
         self.timers[name] = self.timers.get(name, 0.0) + time.perf_counter() - t0
@@ -406,6 +449,7 @@ class Trainer:
             if bar is not None:
                 bar.set_postfix_str(_postfix(row))
         if self.step // r.eval_every != (self.step - n) // r.eval_every or last:
+            self.collect_updates()  # no evaluation of a policy whose losses were not checked
             tc = time.perf_counter()
             self.log.write("eval", {"step": self.step, **self.evaluate()})
             self._timed("eval", tc)
@@ -414,6 +458,7 @@ class Trainer:
 
     def checkpoint_now(self) -> Path:
         """Write a checkpoint at the current step unless the latest one is already there."""
+        self.collect_updates()  # a checkpoint holds no unchecked SAC state (the NaN guard)
         latest = self.ckpt.latest()
         if latest is not None and latest.name == f"step_{self.step:09d}":
             return latest
@@ -429,13 +474,13 @@ class Trainer:
         self.store.add(rec.extras["obs"][:-1], rec.extras["actions"], rec.rewards,
                        bool(rec.success), extras)
         obs, act = jnp.asarray(rec.extras["obs"][:-1]), jnp.asarray(rec.extras["actions"])
-        learned = float(np.asarray(self._predict(self.reward_state.params, obs, act)).sum())
+        learned = self._predict(self.reward_state.params, obs, act).sum()  # a float when logged
         self.recent.append({"return": rec.true_return, "success": rec.success, "learned_return": learned})
         self.recent = self.recent[-20:]
         self.episodes += 1
 
     def _row(self, sac_info: dict[str, float], sps: float) -> dict[str, Any]:
-        rec = self.recent[-10:]
+        rec = self._recent_on_host()[-10:]
         row: dict[str, Any] = {"step": self.step, "episodes": self.episodes, "steps_per_s": sps}
         if rec:
             row["episode_return"] = float(np.mean([e["return"] for e in rec]))
@@ -534,6 +579,12 @@ def _act_and_split_seeds(actor_params: list[dict], obs: jax.Array, keys: list[ja
     return jnp.stack(acts), new_keys
 
 
+@functools.cache
+def _host() -> jax.Device:
+    """The host CPU device (the host actor's)."""
+    return jax.devices("cpu")[0]
+
+
 def seed_sharding(num_seeds: int) -> jax.sharding.NamedSharding | None:
     """Sharding of a leading seed axis over the local devices: a 1-D mesh ``("seed",)`` of the
     largest number of devices that divides ``num_seeds``; ``None`` with one device."""
@@ -551,6 +602,12 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
     r = learners[0].r
     if learners[0].step < r.seed_steps:
         return np.stack([L.rng.uniform(-1, 1, (r.num_envs, L.act_dim)).astype(np.float32) for L in learners])
+    if r.host_actor:  # on the CPU: committed params and key put the call there; obs go as numpy
+        act, keys = _act_and_split_seeds([L.actor_host for L in learners], obs, [L.act_key for L in learners],
+                                         learners[0].sac_state.actor_spec)
+        for L, k in zip(learners, keys, strict=True):
+            L.act_key = k
+        return np.asarray(act)
     if len(learners) == 1:
         L = learners[0]
         act, L.key = _act_and_split(L.sac_state, jnp.asarray(obs[0]), L.key)
@@ -563,8 +620,13 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
     return np.asarray(act)
 
 
-def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]:
-    """One fused SAC call of ``k_steps`` updates for every seed (vmapped when several)."""
+def _update_all(learners: list[Trainer], k_steps: int) -> None:
+    """One fused SAC call of ``k_steps`` updates for every seed (vmapped when several). Waits for it
+    and checks its losses (:meth:`Trainer.collect_updates`), or with ``async_updates`` leaves it
+    running and checks the call before instead."""
+    wait = not learners[0].r.run.async_updates
+    for L in learners:
+        L.collect_updates()  # async: the call before (usually done by now); sync: nothing pending
     for L in learners:
         phase = L._phase_reward()
         if phase == "entropy":
@@ -589,13 +651,10 @@ def _update_all(learners: list[Trainer], k_steps: int) -> list[dict[str, float]]
         for L, st in zip(learners, states, strict=True):
             L.sac_state = st
         metrics = _unstack(m, len(learners))
-    out = []
     for L, mi in zip(learners, metrics, strict=True):
-        info = {k: float(v) for k, v in mi._asdict().items()}
-        if not all(np.isfinite(v) for v in info.values()):
-            raise NonFiniteError(f"SAC loss is not finite at step {L.step} ({L.out}): {info}")
-        out.append(info)
-    return out
+        L._sac_pending = mi
+        if wait:
+            L.collect_updates()
 
 
 def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]:
@@ -612,15 +671,15 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
     k_steps = max(1, int(r.run.update_every * n * r.utd))
     t0, s0 = time.time(), learners[0].step
     bar = _progress(r.steps, s0, r.run.progress)
-    infos: list[dict[str, float]] = [{} for _ in learners]
     try:
         with GracefulStop() as stop:  # SIGINT/SIGTERM: checkpoint at the next safe step, then stop
-            _loop(learners, pool, obs, k_steps, t0, s0, bar, infos, stop)
+            _loop(learners, pool, obs, k_steps, t0, s0, bar, stop)
+        for L in learners:
+            L.collect_updates()
     finally:
         bar.close()
     wall = time.time() - t0
-    return [{"steps": L.step, "wall_s": wall, **L._row(info, 0.0)} for L, info in zip(learners, infos,
-                                                                                      strict=True)]
+    return [{"steps": L.step, "wall_s": wall, **L._row(L.sac_info, 0.0)} for L in learners]
 
 
 def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:
@@ -634,8 +693,8 @@ def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:
 
 
 def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int, t0: float, s0: int, bar,
-          infos: list[dict[str, float]], stop: GracefulStop) -> None:
-    """The environment loop of :func:`run_learners` (``infos`` is updated in place)."""
+          stop: GracefulStop) -> None:
+    """The environment loop of :func:`run_learners`."""
     r = learners[0].r
     S, n = len(learners), r.num_envs
     lead = learners[0]
@@ -661,14 +720,14 @@ def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int,
             L.step += n
         if lead.step >= r.seed_steps and pending >= r.run.update_every * n:
             tc = time.perf_counter()
-            infos[:] = _update_all(learners, k_steps)
+            _update_all(learners, k_steps)
             lead._timed("sac", tc)
             pending = 0
         bar.update(n)
-        for L, info in zip(learners, infos, strict=True):
+        for L in learners:
             if L is not lead:
                 L.timers = lead.timers
-            L.after_step(info, t0, s0, bar if L is lead else None)
+            L.after_step(L.sac_info, t0, s0, bar if L is lead else None)
         if pending == 0 or lead.step < r.seed_steps:  # safe point: no SAC updates owed to past steps
             _stop_if_asked(learners, stop)
 

@@ -1,0 +1,126 @@
+"""The host actor (a CPU copy of the policy acts, so a pool step never waits on the accelerator) and
+asynchronous SAC calls (a call runs while the next ``update_every`` pool steps are collected).
+
+On this CPU-only machine the host IS the default device, so these tests check the bookkeeping -- which
+policy acts when, that every update still runs on the same data, checkpoints and resume -- not speed
+(see ``benchmarks/bench_end_to_end.py`` on the GPU machine for that)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tests.test_pipeline import STEPS, read_jsonl, small_cfg
+from varp_jax import sac
+from varp_jax import train as train_mod
+from varp_jax.launch import make_trainer
+from varp_jax.train import resolve
+
+
+def _record_acts(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int, int, int]]:
+    """(env step, SAC updates of the acting policy, SAC updates done, replay rows) at every policy act."""
+    seen: list[tuple[int, int, int, int]] = []
+    real = train_mod._act_all
+
+    def spy(learners, obs):
+        L = learners[0]
+        if L.step >= L.r.seed_steps:
+            done = int(L.sac_state.step)
+            seen.append((L.step, L.actor_host_step if L.r.host_actor else done, done, L.replay.size))
+        return real(learners, obs)
+
+    monkeypatch.setattr(train_mod, "_act_all", spy)
+    return seen
+
+
+def _updates_seen(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The replay size every fused SAC call samples from."""
+    sizes: list[int] = []
+    real = sac.update_many
+
+    def spy(state, data, key, cfg, num_steps):
+        sizes.append(int(data.size))
+        return real(state, data, key, cfg, num_steps)
+
+    monkeypatch.setattr(sac, "update_many", spy)
+    return sizes
+
+
+def _run(tmp_path: Path, name: str, monkeypatch: pytest.MonkeyPatch, **kw: Any):
+    acts, sizes = _record_acts(monkeypatch), _updates_seen(monkeypatch)
+    t = make_trainer(resolve(small_cfg(tmp_path / name, "sac", update_every=5, **kw)))
+    summary = t.run()
+    monkeypatch.undo()
+    return t, summary, acts, sizes
+
+
+def test_host_actor_is_on_by_default_only_off_the_cpu() -> None:
+    r = resolve(small_cfg(Path("unused"), "sac"))
+    assert r.host_actor is (jax.default_backend() != "cpu")
+    assert resolve(small_cfg(Path("unused"), "sac", host_actor=True)).host_actor is True
+    assert resolve(small_cfg(Path("unused"), "sac", backend="mjx", host_actor=True)).host_actor is False
+
+
+def test_host_actor_acts_with_the_current_policy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Synchronous calls: the host copy is refreshed after every SAC call, so the acting policy has
+    seen every update done (what the device actor gives); its actions are the device actor's for the
+    same key (same parameters, the call merely runs on the host CPU)."""
+    t, summary, acts, sizes = _run(tmp_path, "sync", monkeypatch, host_actor=True)
+    assert summary["steps"] == STEPS and acts
+    assert all(policy == done for _, policy, done, _ in acts)
+    assert len({d for _, _, d, _ in acts}) > 3  # the acting policy changed during the run
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (1, 2, t.obs_dim)))
+    key = jax.device_put(jax.random.PRNGKey(4), train_mod._host())
+    t._refresh_host_actor()
+    a_host, _ = train_mod._act_and_split_seeds([t.actor_host], obs, [key], t.sac_state.actor_spec)
+    a_dev, _ = train_mod._act_and_split(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(4))
+    np.testing.assert_allclose(np.asarray(a_host[0]), np.asarray(a_dev), rtol=1e-5, atol=1e-6)
+
+
+def test_async_updates_lag_the_policy_by_one_call_and_change_no_update(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Asynchronous calls: the same SAC calls on the same replay sizes as the synchronous run (the
+    data the updates see is collected the same way), the same total number of updates, and between
+    calls the acting policy is exactly one call behind the device state."""
+    quiet = dict(host_actor=True, eval_every=100_000, checkpoint_every=100_000)  # (these wait for the
+    # call in flight, so the policy right after them is not behind): evaluation and checkpoint at the end only
+    _, s_sync, acts_sync, sizes_sync = _run(tmp_path, "sync", monkeypatch, **quiet)
+    t, s_async, acts_async, sizes_async = _run(tmp_path, "async", monkeypatch, async_updates=True, **quiet)
+    assert s_async["steps"] == s_sync["steps"] == STEPS
+    assert sizes_async == sizes_sync and len(sizes_sync) > 3
+    k = t.r.run.update_every * t.r.num_envs  # utd 1
+    assert int(t.sac_state.step) == len(sizes_sync) * k
+    lags = {done - policy for _, policy, done, _ in acts_async if done >= 2 * k}
+    assert lags == {k}, lags
+    assert t.actor_host_step == int(t.sac_state.step)  # brought up to date when the run ended
+    assert t._sac_pending is None and np.isfinite(list(t.sac_info.values())).all()
+
+
+def test_async_run_checkpoints_and_resumes(tmp_path: Path) -> None:
+    """A checkpoint waits for the call in flight (so the NaN guard has checked what it stores) and
+    holds the host actor's key; a run resumed from it acts with the checkpoint's policy and key."""
+    out = tmp_path / "run"
+    cfg = dict(steps=STEPS, host_actor=True, async_updates=True, checkpoint_every=1000)
+    t = make_trainer(resolve(small_cfg(out, "pebble", **cfg)))
+    assert t.run()["steps"] == STEPS
+    key_end = np.asarray(t.act_key)
+    np.testing.assert_array_equal(t.host_state()["act_key"], key_end)
+    # go back to the step-2000 checkpoint (Checkpointer keeps the last two) and finish again from there
+    names = sorted(p.name for p in (out / "checkpoints").glob("step_*"))
+    assert names == ["step_000002000", "step_000003000"]
+    shutil.rmtree(out / "checkpoints" / "step_000003000")
+    (out / "checkpoints" / "LATEST").write_text("step_000002000")
+    t2 = make_trainer(resolve(small_cfg(out, "pebble", resume=True, **cfg)))
+    t2.maybe_resume()
+    assert t2.step == 2000 and t2.actor_host_step == int(t2.sac_state.step) > 0
+    assert not np.array_equal(np.asarray(t2.act_key), key_end)
+    t2.close()
+    assert make_trainer(resolve(small_cfg(out, "pebble", resume=True, **cfg))).run()["steps"] == STEPS
+    steps = [r["step"] for r in read_jsonl(out / "metrics.jsonl")]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))
