@@ -81,6 +81,10 @@ def test_host_actor_acts_with_the_current_policy(tmp_path: Path, monkeypatch: py
     a_host, _ = train_mod._act_and_split_seeds([t.actor_host], obs, [key], t.sac_state.actor_spec)
     a_dev, _ = train_mod._act_and_split(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(4))
     np.testing.assert_allclose(np.asarray(a_host[0]), np.asarray(a_dev), rtol=1e-5, atol=1e-6)
+    d_host = train_mod._act_deterministic(t.actor_host, obs[0], t.sac_state.actor_spec)
+    d_dev = sac.act(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(0), deterministic=True)
+    np.testing.assert_allclose(np.asarray(d_host), np.asarray(d_dev), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(d_host), np.asarray(a_dev))  # the sampled action is not the mean
 
 
 def test_async_updates_lag_the_policy_by_one_call_and_change_no_update(

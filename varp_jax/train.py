@@ -372,6 +372,7 @@ class Trainer:
 
     def evaluate(self) -> dict[str, float]:
         """``eval_episodes`` episodes with the deterministic policy in a separate pool."""
+        self.collect_updates()  # no evaluation of a policy whose losses were not checked
         n = self.r.run.eval_episodes
         if self._eval_pool is None:  # one pool for the whole run; seeds differ from training's
             self._eval_pool = EnvPool(self.r.task, n, seed=self.r.run.seed * 10_000 + 5_000, keep_obs=False,
@@ -380,7 +381,10 @@ class Trainer:
         obs = pool.reset() if self._eval_obs is None else self._eval_obs
         done: dict[int, Any] = {}
         while len(done) < n:  # pools auto-reset, so the next evaluation starts on fresh episodes
-            act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(), deterministic=True))
+            if self.r.host_actor:  # collect_updates brought it up to date
+                act = np.asarray(_act_deterministic(self.actor_host, obs, self.sac_state.actor_spec))
+            else:
+                act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(), deterministic=True))
             res = pool.step(act)
             for i, rec in res.episodes:
                 done.setdefault(i, rec)
@@ -449,7 +453,6 @@ class Trainer:
             if bar is not None:
                 bar.set_postfix_str(_postfix(row))
         if self.step // r.eval_every != (self.step - n) // r.eval_every or last:
-            self.collect_updates()  # no evaluation of a policy whose losses were not checked
             tc = time.perf_counter()
             self.log.write("eval", {"step": self.step, **self.evaluate()})
             self._timed("eval", tc)
@@ -577,6 +580,12 @@ def _act_and_split_seeds(actor_params: list[dict], obs: jax.Array, keys: list[ja
         acts.append(sac._sample_action(actor, p, o, k)[0])
         new_keys.append(key)
     return jnp.stack(acts), new_keys
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _act_deterministic(actor_params: dict, obs: jax.Array, spec: tuple) -> jax.Array:
+    """``sac.act(..., deterministic=True)`` from the actor's parameters (the host actor's evaluation)."""
+    return jnp.tanh(sac.Actor(*spec).apply(actor_params, obs)[0])
 
 
 @functools.cache
