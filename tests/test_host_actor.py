@@ -128,3 +128,29 @@ def test_async_run_checkpoints_and_resumes(tmp_path: Path) -> None:
     assert make_trainer(resolve(small_cfg(out, "pebble", resume=True, **cfg))).run()["steps"] == STEPS
     steps = [r["step"] for r in read_jsonl(out / "metrics.jsonl")]
     assert steps == sorted(steps) and len(steps) == len(set(steps))
+
+
+def test_several_seeds_with_the_host_actor_and_async_updates(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--seeds``: every seed's host actor is its own policy (one call behind the device between
+    calls), and the seeds still differ."""
+    from varp_jax.train import MultiSeedTrainer
+
+    seen: list[list[tuple[int, int]]] = []
+    real = train_mod._act_all
+
+    def spy(learners, obs):
+        if learners[0].step >= learners[0].r.seed_steps:
+            seen.append([(L.actor_host_step, int(L.sac_state.step)) for L in learners])
+        return real(learners, obs)
+
+    monkeypatch.setattr(train_mod, "_act_all", spy)
+    rs = [resolve(small_cfg(tmp_path / f"s{s}", "sac", seed=s, host_actor=True, async_updates=True,
+                            update_every=5, eval_every=100_000, checkpoint_every=100_000)) for s in (3, 4)]
+    ms = MultiSeedTrainer(rs)
+    ms.run()
+    k = 5 * rs[0].num_envs
+    assert seen and all(len(x) == 2 for x in seen)
+    assert {done - host for x in seen for host, done in x if done >= 2 * k} == {k}
+    a, b = (np.asarray(jax.tree.leaves(L.actor_host)[0]) for L in ms.learners)
+    assert not np.allclose(a, b)
