@@ -103,7 +103,7 @@ def _session_child(path: str, n_pairs: int, t: int, sessions: int, q: mp.Queue) 
         session()
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    buffer_mb = sum(v[: len(buf)].nbytes for v in buf.data.values()) / 2**20
+    buffer_mb = sum(v[: buf.n_rows].nbytes for v in buf.segments.values()) / 2**20
     q.put({"what": f"session hand-off ({path})", "pairs": n_pairs, "T": t,
            "ms_per_session": 1e3 * float(np.median(times)), "buffer_MB": buffer_mb,
            "peak_rss_growth_MB": (peak - rss0) / 1024})
@@ -120,6 +120,39 @@ def bench_sessions(sizes, t: int = 500, sessions: int = 3) -> list[dict]:
             rows.append(q.get())
             p.join()
     return rows
+
+
+def bench_table(sessions: int, t: int = 500, per_session: int = 50, new_eps: int = 10,
+                store: int = 100, obs: int = 39, act: int = 4) -> list[dict]:
+    """The preference buffer over MetaWorld's schedule with whole-episode pairs: each session draws
+    ``per_session`` pairs from the last ``store`` episodes, ``new_eps`` of them new (soccer: 16 envs
+    x 500 steps, a session every 5,000 steps). Keyed segments (what the trainer stores) against the
+    copy of both segments per pair that the buffer held before (computed, not allocated). Soccer's
+    sizes (obs 39, act 4)."""
+    from varp_jax.preferences import PreferenceBuffer
+
+    rng = np.random.default_rng(0)
+    buf = PreferenceBuffer(sessions * per_session)
+    eps: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+    t0 = time.perf_counter()
+    for _session in range(sessions):
+        for _ in range(new_eps):
+            eps[len(eps)] = (rng.normal(size=(t, obs)).astype(np.float32),
+                             rng.normal(size=(t, act)).astype(np.float32))
+        live = np.arange(max(0, len(eps) - store), len(eps))
+        ia, ib = rng.choice(live, per_session), rng.choice(live, per_session)
+        buf.add(np.stack([eps[e][0] for e in ia]), np.stack([eps[e][1] for e in ia]),
+                np.stack([eps[e][0] for e in ib]), np.stack([eps[e][1] for e in ib]),
+                rng.integers(0, 2, per_session), key_a=[(int(e), 0, t) for e in ia],
+                key_b=[(int(e), 0, t) for e in ib])
+        for e in range(max(0, len(eps) - store - new_eps), max(0, len(eps) - store)):
+            eps[e] = None  # left the store (the buffer keeps its own copy)
+    add_s = time.perf_counter() - t0
+    row_bytes = t * (obs + act + 1) * 4
+    return [{"layout": "segment table (keyed)", "pairs": len(buf), "segments_stored": buf.n_rows,
+             "MB": buf.n_rows * row_bytes / 2**20, "add_s": add_s},
+            {"layout": "a copy per pair", "pairs": len(buf), "segments_stored": 2 * len(buf),
+             "MB": 2 * len(buf) * row_bytes / 2**20, "add_s": float("nan")}]
 
 
 def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> list[dict]:
@@ -154,9 +187,12 @@ def main() -> None:
                       f"{jax.default_backend()}")
     sessions = bench_sessions((2500, 9000) if args.full else (300,), t=500 if args.full else 50)
     print_table(sessions, "feedback session: handing the preference buffer to train (0 epochs)")
+    table = bench_table(200 if args.full else 20)
+    print_table(table, "preference buffer, whole-episode pairs on MetaWorld's schedule (T = 500)")
     scale = scale_study(preset)
     print_table(scale, "L_VLM scale at init vs segment length (preset net)")
     write_json("bench_reward" + ("_full" if args.full else ""), rows, scale_study=scale, sessions=sessions,
+               table=table,
                config={"hidden": cfg.hidden, "ensemble": cfg.ensemble_size, "batch": cfg.batch_size})
 
 

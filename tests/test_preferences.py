@@ -150,10 +150,28 @@ def test_sample_pairs_never_pairs_an_episode_with_itself():
     assert set(pairs.a["ep"]) == {0, 1}
 
 
+def _check_device(buf):
+    """The device copy equals the host: the pairs (gathered from the table) and the table rows in
+    use, each padded to a power of two (padding pairs have weight 0)."""
+    import jax.numpy as jnp
+
+    dev, n = buf.device_arrays()
+    host = buf.arrays()
+    assert n == len(buf) and dev.label.shape[0] == 1 << (n - 1).bit_length()
+    assert dev.obs.shape[0] == 1 << (buf.n_rows - 1).bit_length()
+    for got, want in zip(dev.pairs(jnp.arange(n)), host, strict=True):
+        np.testing.assert_array_equal(np.asarray(got), want)
+    assert not np.any(np.asarray(dev.weight)[n:])
+    for k in ("obs", "act", "mask"):
+        got = np.asarray(getattr(dev, k))[: buf.n_rows]
+        np.testing.assert_array_equal(got, buf.segments[k][: buf.n_rows])
+    return dev, n
+
+
 def test_device_arrays_track_the_host_ring_incrementally():
-    """The device copy equals the host pairs padded to a power of two after every add (growth,
-    partial sessions with discarded labels, ring wrap-around, reload), and training on it gives
-    exactly what training on the host arrays gives."""
+    """The device copy equals the host after every add (growth, partial sessions with discarded
+    labels, ring wrap-around, reload), and training on it gives exactly what training on the host
+    arrays gives."""
     import jax
 
     from varp_jax import reward_model as rm
@@ -162,47 +180,108 @@ def test_device_arrays_track_the_host_ring_incrementally():
     with pytest.raises(ValueError, match="empty"):
         buf.device_arrays()
     rng = np.random.default_rng(3)
-
-    def check():
-        dev, n = buf.device_arrays()
-        host = buf.arrays()
-        assert n == len(buf) and dev.label.shape[0] == 1 << (n - 1).bit_length()
-        for got, want in zip(dev, host, strict=True):
-            got = np.asarray(got)
-            np.testing.assert_array_equal(got[:n], want)
-            assert not np.any(got[n:])  # padding rows stay zero (weight 0)
-        return dev, n
-
     sizes = [(1, [0]), (2, [1, -1]), (3, [0, 0.5, 1]), (3, [-1, 1, 0])]  # 1, 2, 5, 7 -> wraps at 6
     for i, (m, lab) in enumerate(sizes):
         buf.add(*_pairs(m, seed=10 + i), np.array(lab, np.float32),
                 true_return_a=rng.normal(size=m), true_return_b=rng.normal(size=m))
-        dev, n = check()
+        dev, n = _check_device(buf)
     assert buf.full and buf.index == 1
-    dev, n = check()  # no new pairs: the same device copy, nothing uploaded
+    dev, n = _check_device(buf)  # no new pairs: the same device copy, nothing uploaded
     assert dev is buf.device_arrays()[0]
 
     cfg = rm.RewardConfig(hidden=(8,), batch_size=4)
     state = rm.init(jax.random.key(0), 3, 2, cfg)
     a, _ = rm.train(state, buf.arrays(), None, jax.random.key(1), cfg, epochs=3)
     b, _ = rm.train(state, dev, None, jax.random.key(1), cfg, epochs=3, n_valid=n)
-    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+    c, _ = rm.train(state, buf.table(), None, jax.random.key(1), cfg, epochs=3)
+    for x, y, z in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), jax.tree.leaves(c.params),
+                       strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(z))
     with pytest.raises(ValueError, match="n_valid"):
         rm.train(state, dev, None, jax.random.key(1), cfg, n_valid=dev.label.shape[0] + 1)
 
     saved = buf.state_dict()
-    assert saved["data"]["obs_a"].shape[0] == len(buf)  # rows, not the whole ring
-    views = buf.state_dict(copy=False)["data"]
-    assert np.shares_memory(views["obs_a"], buf.data["obs_a"])
-    assert not np.shares_memory(saved["data"]["obs_a"], buf.data["obs_a"])
-    np.testing.assert_array_equal(views["obs_a"], saved["data"]["obs_a"])
+    assert saved["pairs"]["label"].shape[0] == len(buf)  # rows, not the whole ring
+    assert saved["segments"]["obs"].shape[0] == buf.n_rows
+    views = buf.state_dict(copy=False)["segments"]
+    assert np.shares_memory(views["obs"], buf.segments["obs"])
+    assert not np.shares_memory(saved["segments"]["obs"], buf.segments["obs"])
     other = PreferenceBuffer(1)
     other.load_state_dict(saved)
     other.add(*_pairs(1, seed=99), np.array([1.0]))
     buf.add(*_pairs(1, seed=99), np.array([1.0]))
-    np.testing.assert_array_equal(np.asarray(other.device_arrays()[0].obs_a),
-                                  np.asarray(buf.device_arrays()[0].obs_a))
+    for x, y in zip(other.arrays(), buf.arrays(), strict=True):
+        np.testing.assert_array_equal(x, y)
+    _check_device(other)
+
+
+def _keyed(n_pairs, n_eps, seed, t=4, d=3, a=2):
+    """Pairs drawn from ``n_eps`` fixed episodes (keys = episode ids), as the trainer makes them."""
+    rng = np.random.default_rng(seed)
+    eps_obs, eps_act = rng.normal(size=(n_eps, t, d)), rng.normal(size=(n_eps, t, a))
+    ia, ib = rng.integers(0, n_eps, n_pairs), rng.integers(0, n_eps, n_pairs)
+    return (eps_obs[ia], eps_act[ia], eps_obs[ib], eps_act[ib]), [(int(e), 0, t) for e in ia], \
+        [(int(e), 0, t) for e in ib]
+
+
+def test_segments_shared_by_pairs_are_stored_once():
+    """Keyed segments: one table row per distinct segment, the same pairs as a copy per pair, the
+    same training; rows freed when the ring drops their last pair are reused."""
+    import jax
+
+    from varp_jax import reward_model as rm
+
+    (oa, aa, ob, ab), ka, kb = _keyed(40, 6, seed=0)
+    lab = np.random.default_rng(1).integers(0, 2, 40).astype(np.float32)
+    shared, plain = PreferenceBuffer(64), PreferenceBuffer(64)
+    assert shared.add(oa, aa, ob, ab, lab, key_a=ka, key_b=kb) == 40
+    plain.add(oa, aa, ob, ab, lab)
+    assert shared.n_rows == len(set(ka) | set(kb)) <= 6 and plain.n_rows == 80
+    for x, y in zip(shared.arrays(), plain.arrays(), strict=True):
+        np.testing.assert_array_equal(x, y)
+    _check_device(shared)
+    cfg = rm.RewardConfig(hidden=(8,), batch_size=8)
+    state = rm.init(jax.random.key(0), 3, 2, cfg)
+    outs = []
+    for buf in (shared, plain):
+        dev, n = buf.device_arrays()
+        outs.append(rm.train(state, dev, None, jax.random.key(2), cfg, epochs=2, n_valid=n)[0])
+    for x, y in zip(*(jax.tree.leaves(o.params) for o in outs), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    # a small ring over new episodes: the old episodes' rows are released and reused
+    ring = PreferenceBuffer(4)
+    for session in range(6):
+        (oa, aa, ob, ab), ka, kb = _keyed(4, 3, seed=10 + session)
+        ka = [(k[0] + 3 * session, *k[1:]) for k in ka]  # each session's own episodes
+        kb = [(k[0] + 3 * session, *k[1:]) for k in kb]
+        ring.add(oa, aa, ob, ab, np.zeros(4), key_a=ka, key_b=kb)
+        assert ring.n_rows <= 6 and len(ring._row_of) <= 3  # never more than the live episodes
+        _check_device(ring)
+    assert int(ring._refs.sum()) == 2 * len(ring)
+    with pytest.raises(ValueError, match="one key per pair"):
+        ring.add(oa, aa, ob, ab, np.zeros(4), key_a=ka[:2], key_b=kb)
+
+
+def test_a_checkpoint_of_the_old_layout_loads():
+    """Checkpoints written before the segment table (a copy of both segments per pair) still load."""
+    buf = PreferenceBuffer(4)
+    oa, aa, ob, ab = _pairs(5, seed=4)
+    buf.add(oa, aa, ob, ab, np.array([0, 1, 0.5, 1, 0], np.float32), labeller="oracle",
+            true_return_a=np.arange(5.0), true_return_b=np.zeros(5))
+    arr, (ra, rb) = buf.arrays(), buf.true_returns()
+    old = {"capacity": 4, "index": buf.index, "full": buf.full, "labeller": buf.labeller.copy(),
+           "data": {"obs_a": arr.obs_a, "act_a": arr.act_a, "mask_a": arr.mask_a, "obs_b": arr.obs_b,
+                    "act_b": arr.act_b, "mask_b": arr.mask_b, "label": arr.label, "true_return_a": ra,
+                    "true_return_b": rb}}
+    other = PreferenceBuffer(1)
+    other.load_state_dict(old)
+    assert (other.index, other.full, len(other)) == (buf.index, buf.full, 4)
+    for x, y in zip(other.arrays(), arr, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(other.true_returns()[0], ra)
+    assert list(other.labeller) == ["oracle"] * 4
 
 
 def test_state_dict_of_a_partly_filled_ring_loads_at_full_capacity():
@@ -210,6 +289,6 @@ def test_state_dict_of_a_partly_filled_ring_loads_at_full_capacity():
     buf.add(*_pairs(3), np.zeros(3))
     other = PreferenceBuffer(1)
     other.load_state_dict(buf.state_dict())
-    assert other.data["obs_a"].shape[0] == 8 and len(other) == 3
+    assert other.pairs["label"].shape[0] == 8 and len(other) == 3
     other.add(*_pairs(6, seed=2), np.ones(6))  # wraps inside the restored capacity
     assert len(other) == 8 and other.index == 1

@@ -70,6 +70,37 @@ class PrefBatch(NamedTuple):
     weight: jax.Array
 
 
+class PrefTable(NamedTuple):
+    """Labelled pairs as indices into a table of distinct segments, each stored once however many
+    pairs hold it (whole episodes: about ten pairs each at MetaWorld's schedule). Segments: obs
+    ``[S,T,d]``, act ``[S,T,a]``, mask ``[S,T]``; pairs: ``seg_a``/``seg_b`` ``[P]`` (int32 rows of
+    the table), label ``[P]``, weight ``[P]``. :meth:`PreferenceBuffer.device_arrays` gives one."""
+
+    obs: jax.Array
+    act: jax.Array
+    mask: jax.Array
+    seg_a: jax.Array
+    seg_b: jax.Array
+    label: jax.Array
+    weight: jax.Array
+
+    def pairs(self, idx: jax.Array) -> PrefBatch:
+        """The pairs ``idx`` (any shape) as a :class:`PrefBatch` (gathered from the table)."""
+        sa, sb = self.seg_a[idx], self.seg_b[idx]
+        return PrefBatch(self.obs[sa], self.act[sa], self.mask[sa], self.obs[sb], self.act[sb],
+                         self.mask[sb], self.label[idx], self.weight[idx])
+
+
+def as_table(prefs: PrefBatch) -> PrefTable:
+    """A :class:`PrefBatch` of ``N`` pairs as a :class:`PrefTable` of ``2N`` segments (a's, then b's)."""
+    xp = jnp if isinstance(prefs.label, jax.Array) else np
+    n = np.shape(prefs.label)[0]
+    cat = lambda x, y: xp.concatenate([xp.asarray(x), xp.asarray(y)])
+    return PrefTable(cat(prefs.obs_a, prefs.obs_b), cat(prefs.act_a, prefs.act_b),
+                     cat(prefs.mask_a, prefs.mask_b), xp.arange(n, dtype=np.int32),
+                     xp.arange(n, 2 * n, dtype=np.int32), prefs.label, prefs.weight)
+
+
 class Segments(NamedTuple):
     """Policy segments: obs ``[M,T,d]``, act ``[M,T,a]``, mask ``[M,T]`` (1 = real step)."""
 
@@ -201,7 +232,7 @@ def update(state: RewardState, pref_batch: PrefBatch, policy_batch: Segments | N
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _train(state: RewardState, prefs: PrefBatch, n_valid: jax.Array, policy: Segments | None,
+def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
            key: jax.Array, cfg: RewardConfig, epochs: jax.Array) -> tuple[RewardState, dict]:
     n_pad = prefs.label.shape[0]
     e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
@@ -225,7 +256,7 @@ def _train(state: RewardState, prefs: PrefBatch, n_valid: jax.Array, policy: Seg
 
         def minibatch(state, xs):
             j, i, w, pi = xs
-            prefs_e = jax.tree.map(lambda x: x[i], prefs)
+            prefs_e = prefs.pairs(i)
             prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None].astype(prefs_e.weight.dtype))
             pol_e = None if policy is None else jax.tree.map(lambda x: x[pi], policy)
 
@@ -259,7 +290,7 @@ def pad_size(n: int) -> int:
     return max(1 << (int(n) - 1).bit_length(), 1)
 
 
-def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Segments | None,
+def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_segments: Segments | None,
           key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None
           ) -> tuple[RewardState, dict]:
     """B-Pref ``train_reward`` epochs in ONE device call: ``while`` over epochs (stops early when the
@@ -267,9 +298,10 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Se
     ``cfg.batch_size`` pairs, each member on its own permutation of the buffer; each minibatch also
     draws ``cfg.agent_num_segments`` policy segments per member for L_agent (``None``: no agent term).
 
-    ``n_valid=None``: ``pref_buffer_arrays`` holds exactly the labelled pairs (host or device); they
-    are padded to a power of two (weight 0) so recompiles happen only log2(N) times. ``n_valid=n``:
-    the arrays are already padded (their first ``n`` rows are the pairs), as
+    The pairs: a :class:`PrefBatch` (both segments of every pair) or a :class:`PrefTable` (pairs as
+    rows of a segment table; the same training). ``n_valid=None``: they are exactly the labelled
+    pairs (host or device) and are padded to a power of two (weight 0) so recompiles happen only
+    log2(N) times. ``n_valid=n``: already padded (the first ``n`` pairs are real), as
     :meth:`varp_jax.preferences.PreferenceBuffer.device_arrays` gives them; nothing is copied.
     Returns the new state and ``{"epochs", "train_acc", "loss"}`` (last epoch)."""
     n = int(np.shape(pref_buffer_arrays.label)[0]) if n_valid is None else int(n_valid)
@@ -277,12 +309,18 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch, policy_segments: Se
         return state, {"epochs": 0, "train_acc": float("nan"), "loss": float("nan")}
     if n_valid is None:
         n_pad = pad_size(n)
-        pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]), np.float32)])
-        prefs = PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays))
+        pad = lambda x: np.concatenate([np.asarray(x), np.zeros((n_pad - n, *np.shape(x)[1:]),
+                                                                np.asarray(x).dtype)])
+        if isinstance(pref_buffer_arrays, PrefTable):
+            t = pref_buffer_arrays
+            prefs = PrefTable(*(jnp.asarray(x) for x in t[:3]), *(jnp.asarray(pad(x)) for x in t[3:]))
+        else:
+            prefs = as_table(PrefBatch(*(jnp.asarray(pad(x)) for x in pref_buffer_arrays)))
     else:
         if not 0 < n <= np.shape(pref_buffer_arrays.label)[0]:
             raise ValueError(f"n_valid={n} outside 1..{np.shape(pref_buffer_arrays.label)[0]} rows")
-        prefs = PrefBatch(*(jnp.asarray(x) for x in pref_buffer_arrays))
+        t = pref_buffer_arrays
+        prefs = PrefTable(*(jnp.asarray(x) for x in (t if isinstance(t, PrefTable) else as_table(t))))
     if policy_segments is not None:
         policy_segments = Segments(*(jnp.asarray(x) for x in policy_segments))
     epochs = cfg.epochs if epochs is None else epochs

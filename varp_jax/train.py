@@ -151,6 +151,12 @@ def resolve(cfg: RunConfig) -> Resolved:
                     utd=utd, backend=cfg.backend, host_actor=host_actor)
 
 
+def _segment_keys(seg: dict[str, np.ndarray]) -> list[tuple[int, int, int]]:
+    """``(episode id, start, length)`` of each segment: the preference buffer stores a segment once."""
+    lengths = seg["mask"].sum(axis=1).astype(int)
+    return [(int(e), int(s), int(n)) for e, s, n in zip(seg["ep"], seg["start"], lengths, strict=True)]
+
+
 @jax.jit
 def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: jax.Array) -> jax.Array:
     """PEBBLE's state-entropy reward of ``obs`` against a fixed sample of stored states."""
@@ -329,7 +335,8 @@ class Trainer:
         ret_a, ret_b = pairs.a["true_rewards"].sum(1), pairs.b["true_rewards"].sum(1)
         stored = self.prefs.add(pairs.a["obs"], pairs.a["act"], pairs.b["obs"], pairs.b["act"], labels,
                                 mask_a=pairs.a["mask"], mask_b=pairs.b["mask"], labeller=self.labeller.name,
-                                true_return_a=ret_a, true_return_b=ret_b)
+                                true_return_a=ret_a, true_return_b=ret_b, key_a=_segment_keys(pairs.a),
+                                key_b=_segment_keys(pairs.b))
         self.schedule.record(self.step, n, stored)
         policy = None
         if r.lam > 0:
