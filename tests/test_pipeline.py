@@ -124,6 +124,13 @@ def test_smoke_run_writes_everything(run_method, method: str) -> None:
         assert all(r["label"] in (0.0, 0.5, 1.0, -1.0) for r in labels)
         assert len({r["key"] for r in labels}) == len(labels)
         assert rows[-1]["labels_used"] == s["labels_used"]
+        import pickle
+
+        prefs = pickle.loads((ck / latest / "host.pkl").read_bytes())["prefs"]
+        n_pairs = len(prefs["pairs"]["label"])
+        assert n_pairs == s["labels_used"] and all(k is not None for k in prefs["keys"])  # named segments
+        if cfg["feedback"]["segment_kind"] == "episode":  # the run's two episodes, each stored once
+            assert len(prefs["refs"]) == 2 and sum(prefs["refs"]) == 2 * n_pairs > 2
     else:
         assert "labels_used" not in s and not (out / "labels.jsonl").exists()
 
