@@ -1,6 +1,5 @@
 # drawer-open and cheetah SAC (true reward, 500k) side by side: curves; their times are shared-card times.
 source scripts/device/pre.sh
-cat $OUT/gpu.txt
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 memlog $OUT/mem_pair.txt; M=$!
 T0=$(date +%s)

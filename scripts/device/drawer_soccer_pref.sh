@@ -1,10 +1,7 @@
 # bash scripts/device/drawer_soccer_pref.sh [SECONDS=560]: issue 7's runs -- drawer-open VARP and PEBBLE,
 # soccer PEBBLE (scripted teacher, presets' full length), side by side, host actor + --async-updates,
 # resumable. Their times are shared-card times.
-T00=$(date +%s); source scripts/device/pre.sh
-LIM=${1:-560}
-left() { echo $(( T00 + LIM - $(date +%s) )); }
-cat $OUT/gpu.txt
+LIM=${1:-560}; source scripts/device/pre.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 memlog $OUT/mem_pref.txt; M=$!
 T0=$(date +%s)

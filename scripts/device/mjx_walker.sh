@@ -1,9 +1,6 @@
 # bash scripts/device/mjx_walker.sh [SECONDS]: MJX benches at 1024/4096 envs (compile side by side, time
 # one at a time), the 1M-step MJX walker run, then MJX vs CPU-backend SAC at the same settings.
-T00=$(date +%s); source scripts/device/pre.sh
-LIM=${1:-575}
-left() { echo $(( T00 + ${1:-$LIM} - $(date +%s) )); }
-cat $OUT/gpu.txt
+LIM=${1:-575}; source scripts/device/pre.sh
 mjx_benches $(( LIM * 40 / 100 ))
 unset XLA_PYTHON_CLIENT_PREALLOCATE
 memlog $OUT/mem_mjx.txt; M=$!

@@ -2,10 +2,7 @@
 # (500k steps each, CPU backend, the default host actor), side by side on one card (curves; their times
 # are shared-card times), then bench_sac --full in whatever time is left. A run that fails (not a
 # timeout) in its first minutes is resumed with --host-actor False.
-T00=$(date +%s); source scripts/device/pre.sh
-LIM=${1:-540}
-left() { echo $(( T00 + LIM - $(date +%s) )); }
-cat $OUT/gpu.txt
+LIM=${1:-540}; source scripts/device/pre.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 memlog $OUT/mem_three.txt; M=$!
 T0=$(date +%s)

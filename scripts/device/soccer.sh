@@ -2,10 +2,7 @@
 # the full 1M steps, alone on the card, host actor + --async-updates, resumable (run it again on a warm
 # machine to go on) -- then, in the time left, bench_end_to_end on soccer with the device actor, the host
 # actor and async updates (the same call, so their ratios compare).
-T00=$(date +%s); source scripts/device/pre.sh
-LIM=${1:-560}
-left() { echo $(( T00 + LIM - $(date +%s) )); }
-cat $OUT/gpu.txt
+LIM=${1:-560}; source scripts/device/pre.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 memlog $OUT/mem_soccer.txt; M=$!
 T0=$(date +%s)

@@ -1,6 +1,5 @@
 # walker SAC on the true reward, 500k steps, CPU backend, alone on the card (curve + timing), then bench_sac.
 source scripts/device/pre.sh
-cat $OUT/gpu.txt
 memlog $OUT/mem_walker.txt; M=$!
 T0=$(date +%s)
 timeout 465 python3 -m experiments.run --task walker --method sac --out runs/walker-sac-s0 --resume > $OUT/walker.log 2>&1
