@@ -15,9 +15,11 @@ steps since the loop started over wall time, so start-up is excluded), the subpr
 (including imports, pool start and compilation), the stage times ``time_act``, ``time_env``,
 ``time_store``, ``time_sac``, ``time_feedback``, ``time_eval``, ``time_checkpoint`` of the whole run
 (from ``summary.json``, which includes the final evaluation and checkpoint) as seconds and as a
-share of the loop's wall time, and the peak resident memory from ``resource.getrusage``:
-``ru_maxrss`` of the trainer process and of its largest finished child (an env worker), and their
-sum. Prints a table and writes ``bench_end_to_end.json`` (``--out``). Never asserts a time.
+share of the loop's wall time, and peak resident memory: ``rss_tree_peak_mb``, the largest sum of the
+resident memory of the trainer and all its processes (env and evaluation workers), sampled every
+0.5 s from ``/proc`` (shown as ``peak_rss_all_mb``), and from ``resource.getrusage`` the
+``ru_maxrss`` of the trainer and of its largest finished child. Prints a table and writes
+``bench_end_to_end.json`` (``--out``). Never asserts a time.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import print_table, write_json
+from benchmarks.common import PeakTreeRSS, print_table, write_json
 
 PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
 STAGES = ("act", "env", "store", "sac", "feedback", "eval", "checkpoint")
@@ -42,16 +44,17 @@ MODES = {"auto": dict(host_actor=None), "device": dict(host_actor=False), "host"
 
 
 def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, run_dir: str,
-           result: str, mode: str = "auto") -> None:
+           result: str, mode: str = "auto", num_workers: int | None = None) -> None:
     """Run one training in this process and write what the parent reports to ``result``."""
     from experiments.run import main as run_main
     from varp_jax.config import RunConfig
 
     cfg = RunConfig(task=task, method=method, labeller="scripted", steps=steps, small=small,
                     out=run_dir, progress=False, eval_episodes=eval_episodes,
-                    log_every=max(steps // 4, 1), **MODES[mode])
+                    log_every=max(steps // 4, 1), num_workers=num_workers, **MODES[mode])
     t0 = time.perf_counter()
-    summary = run_main(cfg)
+    with PeakTreeRSS(0.5) as mem:
+        summary = run_main(cfg)
     wall = time.perf_counter() - t0
     rows = [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
             if line.strip()]
@@ -62,16 +65,18 @@ def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, 
         "summary": summary, "last_metrics": rows[-1] if rows else {}, "wall_s": wall,
         "num_envs": config.get("num_envs"), "task": config.get("task"),
         "host_actor": config.get("host_actor"),
-        "rss_self_mb": self_kb / 1024, "rss_max_child_mb": child_kb / 1024}, default=str))
+        "rss_self_mb": self_kb / 1024, "rss_max_child_mb": child_kb / 1024, "rss_tree_peak_mb": mem.peak_mb},
+        default=str))
 
 
 def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int,
-             work: Path, mode: str = "auto") -> dict[str, Any]:
+             work: Path, mode: str = "auto", num_workers: int | None = None) -> dict[str, Any]:
     run_dir, result = work / f"{task}-{mode}-run", work / f"{task}-{mode}.json"
     shutil.rmtree(run_dir, ignore_errors=True)  # a --keep rerun starts a fresh run, not a resume
     cmd = [sys.executable, "-m", "benchmarks.bench_end_to_end", "--child", task, "--method", method,
            "--steps", str(steps), "--eval-episodes", str(eval_episodes), "--run-dir", str(run_dir),
-           "--result", str(result), "--modes", mode] + (["--small"] if small else [])
+           "--result", str(result), "--modes", mode, "--small" if small else "--no-small"] \
+        + ([] if num_workers is None else ["--num-workers", str(num_workers)])
     print(f"-- {task}: {' '.join(cmd[1:])}", flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd)
@@ -92,18 +97,22 @@ def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int
         row[f"pct_{s}"] = 100 * row[f"time_{s}"] / loop_wall
     row.update(rss_self_mb=res["rss_self_mb"], rss_max_child_mb=res["rss_max_child_mb"],
                rss_peak_mb=res["rss_self_mb"] + res["rss_max_child_mb"],
+               rss_tree_peak_mb=res["rss_tree_peak_mb"],
                labels_used=summ.get("labels_used"), episode_return=summ.get("episode_return"))
     return row
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--full", action="store_true", help="real presets, all paper tasks, 100k steps")
     p.add_argument("--tasks", nargs="*", default=None)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--method", default="varp", help="varp, pebble, rlvlmf, ... (scripted teacher)")
     p.add_argument("--small", action="store_true", default=None, help="tiny nets (default unless --full)")
+    p.add_argument("--no-small", dest="small", action="store_false", help="the real presets' nets")
     p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--num-workers", type=int, default=None,
+                   help="env worker processes of the training pool (default: the run's, one per core)")
     p.add_argument("--modes", nargs="*", default=["auto"], choices=list(MODES),
                    help="ways of acting/updating to run each task with (see the module docstring)")
     p.add_argument("--out", default="runs/benchmarks", help="directory of bench_end_to_end.json")
@@ -111,26 +120,28 @@ def main() -> None:
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--run-dir", default=None, help=argparse.SUPPRESS)
     p.add_argument("--result", default=None, help=argparse.SUPPRESS)
-    args = p.parse_args()
+    args = p.parse_args(argv)
     small = (not args.full) if args.small is None else args.small
     steps = args.steps or (100_000 if args.full else 2_000)
     episodes = args.eval_episodes or (10 if args.full else 1)
     if args.child:
-        _child(args.child, args.method, steps, small, episodes, args.run_dir, args.result, args.modes[0])
+        _child(args.child, args.method, steps, small, episodes, args.run_dir, args.result, args.modes[0],
+               args.num_workers)
         return
     tasks = args.tasks or (list(PAPER_TASKS) if args.full else ["cheetah", "soccer"])
     Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.keep:
         work = Path(args.out) / "end_to_end_runs"
         work.mkdir(exist_ok=True)
-        rows = [run_task(t, args.method, steps, small, episodes, work, m) for t in tasks for m in args.modes]
+        rows = [run_task(t, args.method, steps, small, episodes, work, m, args.num_workers)
+                for t in tasks for m in args.modes]
     else:
         with tempfile.TemporaryDirectory(prefix="varp_e2e_") as tmp:
-            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp), m)
+            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp), m, args.num_workers)
                     for t in tasks for m in args.modes]
     brief = [{k: r[k] for k in ("task", "mode", "num_envs", "steps", "steps_per_s", "process_wall_s")}
              | {f"%{s}": r[f"pct_{s}"] for s in (*STAGES, "other")}
-             | {"peak_rss_mb": r["rss_peak_mb"]} for r in rows]
+             | {"peak_rss_all_mb": r["rss_tree_peak_mb"]} for r in rows]
     print_table(brief, f"whole loop, method {args.method}, scripted teacher, "
                        f"{'--small' if small else 'real presets'}, {steps:,} steps "
                        f"(stage shares in % of the loop's wall time)")

@@ -62,6 +62,61 @@ def timeit(fn: Callable[[], Any], *, repeats: int = 3, warmup: int = 1) -> float
     return best
 
 
+def tree_rss_mb(root: int) -> float:
+    """Resident memory (MB) of process ``root`` and all its descendants, summed from ``/proc``
+    (Linux). Pages shared between processes count once per process, so this is an upper bound."""
+    kids: dict[int, list[int]] = {}
+    pages: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{d}/statm") as f:
+                pages[int(d)] = int(f.read().split()[1])
+        except (OSError, ValueError, IndexError):  # the process ended meanwhile
+            continue
+        kids.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root]
+    while todo:
+        p = todo.pop()
+        total += pages.get(p, 0)
+        todo += kids.get(p, [])
+    return total * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class PeakTreeRSS:
+    """``with PeakTreeRSS() as m: ...`` samples :func:`tree_rss_mb` of this process every
+    ``interval`` s in a thread; ``m.peak_mb`` is the largest sample (the env workers included, which
+    ``ru_maxrss`` cannot sum: it gives the largest child only)."""
+
+    def __init__(self, interval: float = 0.5, root: int | None = None):
+        self.interval, self.root, self.peak_mb = interval, root or os.getpid(), 0.0
+
+    def _sample(self) -> None:
+        self.peak_mb = max(self.peak_mb, tree_rss_mb(self.root))
+
+    def __enter__(self) -> PeakTreeRSS:
+        import threading
+
+        self._stop = threading.Event()
+
+        def loop() -> None:
+            while not self._stop.wait(self.interval):
+                self._sample()
+
+        self._sample()
+        self._thread = threading.Thread(target=loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+
 @contextlib.contextmanager
 def exclusive(lock_path: str | os.PathLike | None) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``lock_path`` (nothing when ``None``). Benchmarks started side

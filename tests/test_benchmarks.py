@@ -73,3 +73,40 @@ def test_exclusive_lock_blocks_a_second_holder(tmp_path):
         fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
     with exclusive(None):  # no lock file: a no-op
         pass
+
+
+def test_tree_rss_sums_the_children(tmp_path):
+    """The end-to-end benchmark's memory figure counts every worker: a child holding 200 MB adds
+    about 200 MB to the tree's resident memory (ru_maxrss of the parent would not see it)."""
+    import os
+    import time
+
+    from benchmarks.common import PeakTreeRSS, tree_rss_mb
+
+    alone = tree_rss_mb(os.getpid())
+    code = "import numpy as np, time; a = np.ones(200 * 2**20 // 8); print('ok', flush=True); time.sleep(30)"
+    with PeakTreeRSS(0.05) as mem:
+        child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout.readline().strip() == "ok"
+            time.sleep(0.3)
+            with_child = tree_rss_mb(os.getpid())
+        finally:
+            child.kill()
+            child.wait()
+    assert with_child - alone > 190, (alone, with_child)
+    assert mem.peak_mb >= with_child - 5
+
+
+def test_end_to_end_full_runs_the_real_presets(tmp_path):
+    """``--full`` children train the presets' networks (they used to fall back to ``--small``: the
+    child re-derived it from a ``--full`` it was never given)."""
+    from benchmarks.bench_end_to_end import main
+
+    main(["--full", "--tasks", "cheetah", "--steps", "200", "--eval-episodes", "1", "--keep",
+          "--out", str(tmp_path)])
+    cfg = json.loads((tmp_path / "end_to_end_runs" / "cheetah-auto-run" / "config.json").read_text())
+    assert cfg["run"]["small"] is False and cfg["num_envs"] == 16
+    assert "1024" in str(cfg["sac"]["hidden"])  # DMC's 2x1024, not --small's 32x32
+    rows = json.loads((tmp_path / "bench_end_to_end.json").read_text())["rows"]
+    assert rows[0]["small"] is False and rows[0]["rss_tree_peak_mb"] > rows[0]["rss_self_mb"]
