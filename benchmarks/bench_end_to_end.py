@@ -17,8 +17,10 @@ steps since the loop started over wall time, so start-up is excluded), the subpr
 (from ``summary.json``, which includes the final evaluation and checkpoint) as seconds and as a
 share of the loop's wall time, and peak resident memory: ``rss_tree_peak_mb``, the largest sum of the
 resident memory of the trainer and all its processes (env and evaluation workers), sampled every
-0.5 s from ``/proc`` (shown as ``peak_rss_all_mb``), and from ``resource.getrusage`` the
-``ru_maxrss`` of the trainer and of its largest finished child. Prints a table and writes
+0.5 s from ``/proc`` (shown as ``peak_rss_all_mb``), ``rss_trainer_peak_mb``, the trainer alone,
+sampled the same way, and from ``resource.getrusage`` the ``ru_maxrss`` of the trainer and of its
+largest finished child (which start from the high-water mark of the process that started them:
+Linux keeps it across fork and exec). Prints a table and writes
 ``bench_end_to_end.json`` (``--out``). Never asserts a time.
 """
 
@@ -65,7 +67,8 @@ def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, 
         "summary": summary, "last_metrics": rows[-1] if rows else {}, "wall_s": wall,
         "num_envs": config.get("num_envs"), "task": config.get("task"),
         "host_actor": config.get("host_actor"),
-        "rss_self_mb": self_kb / 1024, "rss_max_child_mb": child_kb / 1024, "rss_tree_peak_mb": mem.peak_mb},
+        "rss_self_mb": self_kb / 1024, "rss_max_child_mb": child_kb / 1024, "rss_tree_peak_mb": mem.peak_mb,
+        "rss_trainer_peak_mb": mem.peak_root_mb},
         default=str))
 
 
@@ -97,7 +100,7 @@ def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int
         row[f"pct_{s}"] = 100 * row[f"time_{s}"] / loop_wall
     row.update(rss_self_mb=res["rss_self_mb"], rss_max_child_mb=res["rss_max_child_mb"],
                rss_peak_mb=res["rss_self_mb"] + res["rss_max_child_mb"],
-               rss_tree_peak_mb=res["rss_tree_peak_mb"],
+               rss_tree_peak_mb=res["rss_tree_peak_mb"], rss_trainer_peak_mb=res["rss_trainer_peak_mb"],
                labels_used=summ.get("labels_used"), episode_return=summ.get("episode_return"))
     return row
 

@@ -133,20 +133,19 @@ def bench_table(sessions: int, t: int = 500, per_session: int = 50, new_eps: int
 
     rng = np.random.default_rng(0)
     buf = PreferenceBuffer(sessions * per_session)
-    eps: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+    eps: list[tuple[np.ndarray, np.ndarray]] = []  # the store: the last ``store`` episodes
+    first = 0  # the id of eps[0]
     t0 = time.perf_counter()
     for _session in range(sessions):
-        for _ in range(new_eps):
-            eps[len(eps)] = (rng.normal(size=(t, obs)).astype(np.float32),
-                             rng.normal(size=(t, act)).astype(np.float32))
-        live = np.arange(max(0, len(eps) - store), len(eps))
-        ia, ib = rng.choice(live, per_session), rng.choice(live, per_session)
+        eps += [(rng.normal(size=(t, obs)).astype(np.float32), rng.normal(size=(t, act)).astype(np.float32))
+                for _ in range(new_eps)]
+        first += max(0, len(eps) - store)
+        eps = eps[-store:]  # the older ones left the store (the buffer keeps its own copy)
+        ia, ib = rng.choice(len(eps), per_session), rng.choice(len(eps), per_session)
         buf.add(np.stack([eps[e][0] for e in ia]), np.stack([eps[e][1] for e in ia]),
                 np.stack([eps[e][0] for e in ib]), np.stack([eps[e][1] for e in ib]),
-                rng.integers(0, 2, per_session), key_a=[(int(e), 0, t) for e in ia],
-                key_b=[(int(e), 0, t) for e in ib])
-        for e in range(max(0, len(eps) - store - new_eps), max(0, len(eps) - store)):
-            eps[e] = None  # left the store (the buffer keeps its own copy)
+                rng.integers(0, 2, per_session), key_a=[(first + int(e), 0, t) for e in ia],
+                key_b=[(first + int(e), 0, t) for e in ib])
     add_s = time.perf_counter() - t0
     row_bytes = t * (obs + act + 1) * 4
     return [{"layout": "segment table (keyed)", "pairs": len(buf), "segments_stored": buf.n_rows,

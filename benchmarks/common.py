@@ -93,9 +93,14 @@ class PeakTreeRSS:
 
     def __init__(self, interval: float = 0.5, root: int | None = None):
         self.interval, self.root, self.peak_mb = interval, root or os.getpid(), 0.0
+        self.peak_root_mb = 0.0  # the root process alone (ru_maxrss cannot say: a child inherits its
+        # parent's high-water mark across fork and exec)
 
     def _sample(self) -> None:
         self.peak_mb = max(self.peak_mb, tree_rss_mb(self.root))
+        with open(f"/proc/{self.root}/statm") as f:
+            root = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        self.peak_root_mb = max(self.peak_root_mb, root)
 
     def __enter__(self) -> PeakTreeRSS:
         import threading

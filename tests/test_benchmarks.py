@@ -109,4 +109,6 @@ def test_end_to_end_full_runs_the_real_presets(tmp_path):
     assert cfg["run"]["small"] is False and cfg["num_envs"] == 16
     assert "1024" in str(cfg["sac"]["hidden"])  # DMC's 2x1024, not --small's 32x32
     rows = json.loads((tmp_path / "bench_end_to_end.json").read_text())["rows"]
-    assert rows[0]["small"] is False and rows[0]["rss_tree_peak_mb"] > rows[0]["rss_self_mb"]
+    # the workers count: the tree's peak is above the trainer's own (ru_maxrss, rss_self_mb, is not a
+    # fair comparison: the child inherits this test process's high-water mark)
+    assert rows[0]["small"] is False and rows[0]["rss_tree_peak_mb"] > rows[0]["rss_trainer_peak_mb"] + 100

@@ -168,10 +168,7 @@ class PreferenceBuffer:
         n = len(self)
         if n == 0:
             return PrefBatch(*(np.zeros((0,)) for _ in range(8)))
-        t = self.table()
-        sa, sb = t.seg_a, t.seg_b
-        return PrefBatch(t.obs[sa], t.act[sa], t.mask[sa], t.obs[sb], t.act[sb], t.mask[sb], t.label,
-                         t.weight)
+        return self.table().pairs(np.arange(n))
 
     def device_arrays(self) -> tuple[PrefTable, int]:
         """``(table, n)``: the stored pairs and the segment table on the device, each padded to a
@@ -184,20 +181,17 @@ class PreferenceBuffer:
             raise ValueError("the preference buffer is empty")
         p_size, s_size = pad_size(n), pad_size(self.n_rows)
         dev = self._dev
-        if dev is not None and dev.obs.shape[0] != s_size:  # the table outgrew its power of two
-            dev = None
-        if dev is not None and dev.label.shape[0] != p_size:
-            pairs = self._pairs_on_device(p_size, n)
-            dev = dev._replace(**pairs)
-        if dev is None:
-            self._dev = None  # free the old copy before the new one is made
+        if dev is None or dev.obs.shape[0] != s_size:  # none yet, or the table outgrew its power of two
+            self._dev = dev = None  # free the old copy before the new one is made
             # column by column, padded on the device: no padded copy on the host
             seg = {k: _padded(s_size, self.segments[k][: self.n_rows]) for k in _SEG_KEYS}
             dev = PrefTable(**seg, **self._pairs_on_device(p_size, n))
         else:
             if self._dirty_rows:
                 dev = dev._replace(**self._scatter(dev, _SEG_KEYS, self._dirty_rows, s_size, self.segments))
-            if self._dirty_pairs:
+            if dev.label.shape[0] != p_size:  # the pairs outgrew theirs: rebuilt, dirty ones included
+                dev = dev._replace(**self._pairs_on_device(p_size, n))
+            elif self._dirty_pairs:
                 cols = {"seg_a": self.pairs["seg_a"], "seg_b": self.pairs["seg_b"],
                         "label": self.pairs["label"], "weight": np.ones(self.capacity, np.float32)}
                 dev = dev._replace(**self._scatter(dev, tuple(cols), self._dirty_pairs, p_size, cols))
