@@ -169,6 +169,22 @@ def test_workers_without_rendering_do_not_load_jax():
     assert _maps_jaxlib(os.getpid())  # the check itself sees a loaded jaxlib
 
 
+def test_workers_live_in_their_own_process_group_and_close_cleanly():
+    """A group-wide SIGTERM (``timeout``) or SIGINT (Ctrl-C) is for the run to handle; it must not kill
+    the workers under it (tests/test_pipeline.py's interrupt test sends one to a run's own session; here
+    a group-wide signal would reach pytest's parents too). close() still stops the workers."""
+    pool = EnvPool("cheetah", 2, seed=0, backend="process", num_workers=2, action_repeat=8)
+    try:
+        pool.reset()
+        groups = {os.getpgid(p.pid) for p in pool._procs}
+        assert os.getpgrp() not in groups
+        assert groups == {p.pid for p in pool._procs}  # each leads its own group
+        assert pool.step(np.zeros((2, pool.act_dim), np.float32)).obs.shape == (2, pool.obs_dim)
+    finally:
+        pool.close()
+    assert not any(p.is_alive() for p in pool._procs)
+
+
 def test_pool_autoreset_keeps_episode_record():
     with EnvPool("cheetah", 2, seed=0, backend="sync", render_final=True, action_repeat=8,
                  width=48, height=48) as pool:

@@ -390,22 +390,27 @@ def test_new_transitions_are_trained_on_the_learned_reward(tmp_path: Path) -> No
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig: int) -> None:
     """Ctrl-C or ``timeout`` (SIGTERM) loses nothing: the run checkpoints at the next safe step (no
-    regular checkpoint is due: --checkpoint-every is larger than the run) and exits 130."""
+    regular checkpoint is due: --checkpoint-every is larger than the run) and exits 130. The signal goes
+    to the whole process group, as a terminal's Ctrl-C and coreutils ``timeout`` send it: the env pool's
+    workers get it too and must leave the shutdown to the run (on the GPU machine, 12-16, two runs
+    under ``timeout`` died of a broken pipe to a worker that the signal had killed)."""
     out = tmp_path / "run"
     args = [sys.executable, "-m", "experiments.run", "--task", "cheetah", "--method", "pebble", "--labeller",
             "scripted", "--small", "--steps", str(STEPS), "--out", str(out), "--eval-episodes", "1",
-            "--log-every", "500", "--checkpoint-every", "100000", "--no-progress", "--compile-cache", ""]
+            "--log-every", "100", "--checkpoint-every", "100000", "--no-progress", "--compile-cache", "",
+            "--update-every", "25"]  # safe points 25 pool steps apart: the signal lands between them
     proc = subprocess.Popen(args, cwd=REPO, env=_env_no_key(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, start_new_session=True)
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 300
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            if metrics.exists() and any(r["step"] >= 1000 for r in read_jsonl(metrics)):
+            # past step 1000's evaluation and reward training: plain env steps, between safe points
+            if metrics.exists() and any(r["step"] >= 1100 for r in read_jsonl(metrics)):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be interrupted"
-        proc.send_signal(sig)
+        os.killpg(proc.pid, sig)  # the run and its env workers
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -413,7 +418,7 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert proc.returncode == 130, err[-2000:]
     assert "writing a checkpoint" in err and "continue with --resume" in err
     step = int((out / "checkpoints" / "LATEST").read_text().strip().removeprefix("step_"))
-    assert 1000 <= step < STEPS
+    assert 1100 <= step < STEPS
     event = read_jsonl(out / "events.jsonl")[-1]
     assert (event["step"], event["event"], event["signal"]) == (step, "interrupted", signal.Signals(sig).name)
     summary = run_cli.main(small_cfg(out, "pebble", resume=True, checkpoint_every=100_000))

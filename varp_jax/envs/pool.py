@@ -17,6 +17,7 @@ measured faster than shared memory needs to be at these sizes (see the README's 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import pickle
 import traceback
 from collections.abc import Sequence
@@ -101,6 +102,12 @@ class _EpisodeRunner:
 
 def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, keep_obs: bool,
             count: int, constructor: Any = None) -> None:
+    # Its own process group: Ctrl-C in a terminal and coreutils `timeout` signal the run's whole group,
+    # and the run handles that (a checkpoint at its next safe step, then it closes the pool); a worker
+    # killed by the same signal would break the pool under the steps before that safe step. close()
+    # and multiprocessing's exit still stop a worker with SIGTERM, and one whose parent is gone sees
+    # EOF and returns.
+    os.setpgid(0, 0)
     try:
         if constructor is not None:  # a task registered at run time in the parent (spawn: fresh registry)
             register(task, constructor, overwrite=True)
