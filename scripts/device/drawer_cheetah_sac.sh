@@ -8,4 +8,4 @@ T0=$(date +%s)
 wait $P; P=""; kill $M
 save runs/drawer-open-sac-s0 drawer; save runs/cheetah-sac-s0 cheetah
 tail -1 $OUT/drawer.log $OUT/cheetah.log; tail -2 runs/*/eval.jsonl
-kill $(jobs -p) 2>/dev/null; true
+finish

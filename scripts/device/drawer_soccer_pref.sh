@@ -11,4 +11,4 @@ for tm in drawer-open:varp drawer-open:pebble soccer:pebble; do
 done
 wait $P; P=""; kill $M
 for tm in drawer-open-varp drawer-open-pebble soccer-pebble; do save runs/$tm-s0 $tm; tr '\r' '\n' < $OUT/$tm.log | grep -v "^ *$" | tail -2; done
-kill $(jobs -p) 2>/dev/null; true
+finish

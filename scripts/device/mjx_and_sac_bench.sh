@@ -3,4 +3,4 @@ LIM=${1:-280}; source scripts/device/pre.sh
 mjx_benches $(( LIM * 50 / 100 ))
 timeout $(( T00 + LIM - $(date +%s) )) python3 -m benchmarks.bench_sac --full --ks 1 1000 --unroll 1 8 2>&1 | tee $OUT/bench_sac.log | tail -25
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
-kill $(jobs -p) 2>/dev/null; true
+finish

@@ -16,4 +16,4 @@ T0=$(date +%s)
 wait $P; P=""
 save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
 tail -1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -1 runs/walker-*-sac-s0/eval.jsonl
-kill $(jobs -p) 2>/dev/null; true
+finish

@@ -22,4 +22,4 @@ cp runs/benchmarks/*.json $OUT/ 2>/dev/null
 # XLA command buffers (CUDA graphs) that also take in the scan's while loop: MetaWorld sizes only
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 [ $(left) -gt 30 ] && XLA_FLAGS=$CB timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_sac --full --settings metaworld --ks 1 100 1000 --no-seeds 2>&1 | tee $OUT/bench_sac_cmdbuf.log | tail -12
-kill $(jobs -p) 2>/dev/null; true
+finish

@@ -17,4 +17,4 @@ kill $M; save runs/soccer-varp-s0 soccer_varp
 tr '\r' '\n' < $OUT/soccer_varp.log | grep -v "^ *$" | tail -3; tail -1 runs/soccer-varp-s0/eval.jsonl
 [ $(left) -gt 60 ] && timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_end_to_end --full --tasks soccer --steps 15000 --modes device host async 2>&1 | tee $OUT/bench_e2e.log | tail -12
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
-kill $(jobs -p) 2>/dev/null; true
+finish

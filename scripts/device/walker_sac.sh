@@ -9,4 +9,4 @@ kill $M; save runs/walker-sac-s0 walker
 tr '\r' '\n' < $OUT/walker.log | grep -v "^ *$" | tail -3; tail -2 runs/walker-sac-s0/eval.jsonl
 [ $(left) -gt 40 ] && timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_sac --full --settings metaworld --ks 1 100 1000 --unroll 1 8 2>&1 | tee $OUT/bench_sac.log | tail -20
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
-kill $(jobs -p) 2>/dev/null; true
+finish
