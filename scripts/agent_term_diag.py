@@ -1,12 +1,12 @@
 """Does VARP's agent term lift the learned reward to its ceiling? A CPU diagnostic on real drawer-open data.
 
-    python scripts/agent_term_diag.py [--lams 0 0.001 0.01 0.1] [--steps 300] [--hidden 64]
+    python scripts/agent_term_diag.py [--lams 0 0.001 0.01 0.1] [--steps 400] [--pairs 64] [--hidden 64]
 
 Collects 40 drawer-open episodes (500 steps each) whose actions mix MetaWorld's scripted expert and
 uniform noise in per-episode proportions (a wide spread of true returns). 30 are the labelled set:
-128 random pairs of whole episodes, labelled by true return (the scripted teacher). The other 10, with a
-30 % expert share, play the current policy: L_agent draws 50-step segments from them. For each lam it
-trains one reward ensemble (3 members, tanh head, the package's own ``reward_model.train``) for
+``--pairs`` random pairs of whole episodes, labelled by true return (the scripted teacher). The other
+10, with a 30 % expert share, play the current policy: L_agent draws 50-step segments from them. For
+each lam it trains one reward ensemble (3 members, tanh head, the package's own ``reward_model.train``) for
 ``--steps`` gradient steps, and prints, every quarter of the way: the mean learned reward per step on the
 policy's states and on the labelled episodes, the training accuracy, and the rank correlation of learned
 and true episode returns over all 40 episodes. Smaller nets than the preset (``--hidden``) keep it to
@@ -57,9 +57,9 @@ def rank_corr(x: np.ndarray, y: np.ndarray) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--lams", type=float, nargs="+", default=[0.0, 0.001, 0.01, 0.1])
-    ap.add_argument("--steps", type=int, default=300, help="gradient steps per lam")
+    ap.add_argument("--steps", type=int, default=400, help="gradient steps per lam")
     ap.add_argument("--hidden", type=int, default=64)
-    ap.add_argument("--pairs", type=int, default=128)
+    ap.add_argument("--pairs", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     t0 = time.time()
