@@ -14,6 +14,7 @@ import argparse
 import multiprocessing as mp
 import resource
 import time
+from dataclasses import replace
 from functools import partial
 
 import jax
@@ -43,16 +44,23 @@ def _run_predict(params, o, a) -> None:
     jax.block_until_ready(rm.predict(params, o, a))
 
 
-def bench_updates(cfg: rm.RewardConfig, seg_lens, repeats: int) -> list[dict]:
+def bench_updates(cfg: rm.RewardConfig, seg_lens, repeats: int,
+                  dtypes=("float32", "bfloat16")) -> list[dict]:
+    """Reward-model updates per second at each segment length, with float32 layers and with
+    ``--reward-dtype bfloat16`` (bf16 layers, float32 parameters), in one process so they compare."""
     rows, rng = [], np.random.default_rng(0)
     for t in seg_lens:
-        state = rm.init(jax.random.key(0), OBS, ACT, cfg)
         prefs = _prefs(rng, cfg.batch_size, t)
         pol = rm.Segments(*_prefs(rng, cfg.agent_num_segments, t)[:3])
-        n = 5
-        sec = timeit(partial(_run_updates, state, prefs, pol, cfg, n), repeats=repeats)
-        rows.append({"what": "update (VARP)", "T": t, "batch": cfg.batch_size, "per_s": n / sec,
-                     "transitions_per_s": n * t * (2 * cfg.batch_size + cfg.agent_num_segments) / sec})
+        for dt in dtypes:
+            bf16 = partial(rm.make_net, tuple(cfg.hidden), jnp.bfloat16)
+            c = cfg if dt == "float32" else replace(cfg, net=bf16)
+            state = rm.init(jax.random.key(0), OBS, ACT, c)
+            n = 5
+            sec = timeit(partial(_run_updates, state, prefs, pol, c, n), repeats=repeats)
+            rows.append({"what": "update (VARP)", "dtype": dt, "T": t, "batch": cfg.batch_size,
+                         "per_s": n / sec,
+                         "transitions_per_s": n * t * (2 * cfg.batch_size + cfg.agent_num_segments) / sec})
     return rows
 
 

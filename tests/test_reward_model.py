@@ -191,3 +191,42 @@ def test_oracle_labels_cheetah_heldout_accuracy():
     acc = rm.accuracy(state.params, held_out)["ensemble"]
     print(f"cheetah held-out accuracy {acc:.3f}")
     assert acc >= 0.9
+
+
+def test_bfloat16_reward_net_matches_float32_and_trains(tmp_path):
+    """``--reward-dtype bfloat16``: the same float32 parameters, bf16 layers; rewards within bf16's
+    precision of the float32 net, a float32 output, and training on it fits the labels as well."""
+    import dataclasses
+    import functools
+
+    from varp_jax.config import RunConfig
+    from varp_jax.train import resolve
+
+    r = resolve(RunConfig(task="cheetah", method="pebble", small=True, reward_dtype="bfloat16",
+                          out=str(tmp_path / "run")))
+    net = r.reward.net
+    assert net is not None and net().dtype == jnp.bfloat16
+    plain = resolve(RunConfig(task="cheetah", method="pebble", small=True, out=str(tmp_path / "b")))
+    assert plain.reward.net is None
+
+    rng = np.random.default_rng(0)
+    cfg = rm.RewardConfig(hidden=(64, 64, 64), batch_size=32, epochs=30, lam=0.0)
+    state = rm.init(jax.random.PRNGKey(0), D, A, cfg)
+    o = jnp.asarray(rng.normal(size=(512, D)), jnp.float32)
+    a = jnp.asarray(rng.uniform(-1, 1, (512, A)), jnp.float32)
+    bf = functools.partial(rm.make_net, (64, 64, 64), jnp.bfloat16)
+    r32 = np.asarray(rm.predict(state.params, o, a))
+    r16 = rm.predict(state.params, o, a, net=bf)
+    assert r16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(r16), r32, atol=3e-2)
+    assert np.abs(np.asarray(r16) - r32).max() > 0  # it did compute in bf16
+
+    prefs = _batch(rng, n=64)
+    y = prefs.obs_b[..., 0].sum(-1) > prefs.obs_a[..., 0].sum(-1)  # a learnable rule
+    prefs = prefs._replace(label=y.astype(np.float32))
+    acc32 = rm.accuracy(rm.train(state, prefs, None, jax.random.PRNGKey(1), cfg)[0].params, prefs)["ensemble"]
+    cfg16 = dataclasses.replace(cfg, net=bf)
+    s16, info = rm.train(state, prefs, None, jax.random.PRNGKey(1), cfg16)
+    acc16 = rm.accuracy(s16.params, prefs, net=bf)["ensemble"]
+    assert jax.tree.leaves(s16.params)[0].dtype == jnp.float32
+    assert acc16 >= acc32 - 0.05 and acc16 > 0.8, (acc16, acc32)

@@ -59,6 +59,10 @@ class RunConfig:
     reward_epochs: int | None = None
     """Most reward-model epochs per feedback session (B-Pref reward_update; training stops earlier
     once its accuracy exceeds 0.97). None: preset (MetaWorld 10, DMC 50, --small 3)."""
+    reward_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Compute dtype of the reward model's layers in training, relabelling and metrics (parameters and
+    segment sums stay float32). bfloat16 is meant for the GPU, where whole-episode reward training is
+    half of a 1M-step VARP run; not yet measured there. Not with a custom RewardConfig.net."""
     segment: Literal["auto", "window", "episode"] = "auto"
     """Segments shown to the labeller: window (50 steps, PEBBLE) or episode (whole episodes, VARP).
     auto: preset."""

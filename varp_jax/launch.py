@@ -27,6 +27,9 @@ def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> di
       ``[..., obs_dim + act_dim] -> [..., 1]``, used for every reward-model member instead of the
       MLP (:attr:`~varp_jax.reward_model.RewardConfig.net`).
     """
+    if reward_net is not None and cfg.reward_dtype != "float32":
+        raise ValueError(f"reward_dtype={cfg.reward_dtype!r} applies to the built-in reward MLP; set the "
+                         "dtype inside your own reward_net instead")
     r = resolve(cfg)
     if reward_net is not None:
         r = dataclasses.replace(r, reward=dataclasses.replace(r.reward, net=reward_net))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -20,12 +21,17 @@ class MLP(nn.Module):
     activation: Callable[[jax.Array], jax.Array] = nn.relu
     output_activation: Callable[[jax.Array], jax.Array] | None = None
     kernel_init: Callable = nn.initializers.lecun_normal()
+    dtype: Any = None
+    """Compute dtype of the layers (e.g. ``jnp.bfloat16``); parameters stay float32 and the output is
+    cast back to float32 before ``output_activation``. ``None``: float32 throughout."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for h in self.hidden:
-            x = self.activation(nn.Dense(h, kernel_init=self.kernel_init)(x))
-        x = nn.Dense(self.out_dim, kernel_init=self.kernel_init)(x)
+            x = self.activation(nn.Dense(h, kernel_init=self.kernel_init, dtype=self.dtype)(x))
+        x = nn.Dense(self.out_dim, kernel_init=self.kernel_init, dtype=self.dtype)(x)
+        if self.dtype is not None:
+            x = x.astype(jnp.float32)
         if self.output_activation is not None:
             x = self.output_activation(x)
         return x

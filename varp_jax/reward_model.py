@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import flax.struct
@@ -118,9 +118,11 @@ class RewardState:
     step: jax.Array
 
 
-def make_net(hidden: tuple[int, ...]) -> MLP:
-    """The member network: ``[..., d + a] -> [..., 1]`` in ``[-1, 1]``."""
-    return MLP(hidden=tuple(hidden), out_dim=1, activation=nn.leaky_relu, output_activation=jnp.tanh)
+def make_net(hidden: tuple[int, ...], dtype: Any = None) -> MLP:
+    """The member network: ``[..., d + a] -> [..., 1]`` in ``[-1, 1]``. ``dtype``: the layers' compute
+    dtype (``jnp.bfloat16`` for ``--reward-dtype bfloat16``; parameters stay float32)."""
+    return MLP(hidden=tuple(hidden), out_dim=1, activation=nn.leaky_relu, output_activation=jnp.tanh,
+               dtype=dtype)
 
 
 def _net_from_params(params: dict) -> MLP:

@@ -116,6 +116,9 @@ def resolve(cfg: RunConfig) -> Resolved:
         sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
         r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
                                     agent_num_segments=8)
+    if cfg.reward_dtype == "bfloat16":
+        bf16 = functools.partial(rm.make_net, tuple(r_cfg.hidden), jnp.bfloat16)
+        r_cfg = dataclasses.replace(r_cfg, net=bf16)
     seg = p["segment"] if cfg.segment == "auto" else cfg.segment
     seed_steps = pick(cfg.seed_steps, "seed_steps")
     unsup = pick(cfg.unsup_steps, "unsup_steps") if p["unsup"] else 0
