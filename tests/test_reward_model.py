@@ -208,6 +208,12 @@ def test_bfloat16_reward_net_matches_float32_and_trains(tmp_path):
     assert net is not None and net().dtype == jnp.bfloat16
     plain = resolve(RunConfig(task="cheetah", method="pebble", small=True, out=str(tmp_path / "b")))
     assert plain.reward.net is None
+    from varp_jax.launch import train as launch_train
+
+    with pytest.raises(ValueError, match="inside your own reward_net"):  # before any work
+        launch_train(RunConfig(task="cheetah", method="pebble", small=True, reward_dtype="bfloat16",
+                               out=str(tmp_path / "c")), reward_net=functools.partial(rm.make_net, (8,)))
+    assert not (tmp_path / "c").exists()
 
     rng = np.random.default_rng(0)
     cfg = rm.RewardConfig(hidden=(64, 64, 64), batch_size=32, epochs=30, lam=0.0)
