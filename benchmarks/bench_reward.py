@@ -53,8 +53,7 @@ def bench_updates(cfg: rm.RewardConfig, seg_lens, repeats: int,
         prefs = _prefs(rng, cfg.batch_size, t)
         pol = rm.Segments(*_prefs(rng, cfg.agent_num_segments, t)[:3])
         for dt in dtypes:
-            bf16 = partial(rm.make_net, tuple(cfg.hidden), jnp.bfloat16)
-            c = cfg if dt == "float32" else replace(cfg, net=bf16)
+            c = cfg if dt == "float32" else replace(cfg, net=rm.bf16_net(tuple(cfg.hidden)))
             state = rm.init(jax.random.key(0), OBS, ACT, c)
             n = 5
             sec = timeit(partial(_run_updates, state, prefs, pol, c, n), repeats=repeats)

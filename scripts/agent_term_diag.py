@@ -26,7 +26,7 @@ from varp_jax import reward_model as rm
 from varp_jax.envs import make_env
 
 
-def collect(n_eps: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def collect(n_eps: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     env = make_env("drawer-open")
     rng = np.random.default_rng(seed)
     share = np.concatenate([rng.uniform(0, 1, n_eps - 10), np.full(10, 0.3)])  # the last 10: "the policy"
@@ -46,7 +46,7 @@ def collect(n_eps: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         A.append(np.stack(a_ep))
         R.append(ret)
     env.close()
-    return np.stack(Ob).astype(np.float32), np.stack(A), np.asarray(R), share
+    return np.stack(Ob).astype(np.float32), np.stack(A), np.asarray(R)
 
 
 def rank_corr(x: np.ndarray, y: np.ndarray) -> float:
@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     t0 = time.time()
-    Ob, A, R, share = collect(40, a.seed)
+    Ob, A, R = collect(40, a.seed)
     print(f"40 drawer-open episodes in {time.time() - t0:.0f} s; true returns {R.min():.0f} to {R.max():.0f} "
           f"(the 10 policy episodes: {R[30:].min():.0f} to {R[30:].max():.0f})", flush=True)
     rng = np.random.default_rng(a.seed)

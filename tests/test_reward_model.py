@@ -206,6 +206,9 @@ def test_bfloat16_reward_net_matches_float32_and_trains(tmp_path):
                           out=str(tmp_path / "run")))
     net = r.reward.net
     assert net is not None and net().dtype == jnp.bfloat16
+    again = resolve(RunConfig(task="cheetah", method="pebble", small=True, reward_dtype="bfloat16", seed=1,
+                              out=str(tmp_path / "run1")))
+    assert again.reward == r.reward  # one factory for every seed: the jitted calls compile once
     plain = resolve(RunConfig(task="cheetah", method="pebble", small=True, out=str(tmp_path / "b")))
     assert plain.reward.net is None
     from varp_jax.launch import train as launch_train
@@ -220,7 +223,7 @@ def test_bfloat16_reward_net_matches_float32_and_trains(tmp_path):
     state = rm.init(jax.random.PRNGKey(0), D, A, cfg)
     o = jnp.asarray(rng.normal(size=(512, D)), jnp.float32)
     a = jnp.asarray(rng.uniform(-1, 1, (512, A)), jnp.float32)
-    bf = functools.partial(rm.make_net, (64, 64, 64), jnp.bfloat16)
+    bf = rm.bf16_net((64, 64, 64))
     r32 = np.asarray(rm.predict(state.params, o, a))
     r16 = rm.predict(state.params, o, a, net=bf)
     assert r16.dtype == jnp.float32

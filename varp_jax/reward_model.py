@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -123,6 +123,15 @@ def make_net(hidden: tuple[int, ...], dtype: Any = None) -> MLP:
     dtype (``jnp.bfloat16`` for ``--reward-dtype bfloat16``; parameters stay float32)."""
     return MLP(hidden=tuple(hidden), out_dim=1, activation=nn.leaky_relu, output_activation=jnp.tanh,
                dtype=dtype)
+
+
+@cache
+def bf16_net(hidden: tuple[int, ...]) -> Callable[[], MLP]:
+    """The ``RewardConfig.net`` factory of ``--reward-dtype bfloat16``: :func:`make_net` with bf16
+    layers. Cached, so every config of one width holds the same factory: ``net`` and ``cfg`` are
+    static arguments of the jitted functions, and a fresh ``partial`` per config (one per seed of
+    ``--seeds``) would compile each of them again."""
+    return partial(make_net, tuple(hidden), jnp.bfloat16)
 
 
 def _net_from_params(params: dict) -> MLP:

@@ -117,8 +117,7 @@ def resolve(cfg: RunConfig) -> Resolved:
         r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
                                     agent_num_segments=8)
     if cfg.reward_dtype == "bfloat16":
-        bf16 = functools.partial(rm.make_net, tuple(r_cfg.hidden), jnp.bfloat16)
-        r_cfg = dataclasses.replace(r_cfg, net=bf16)
+        r_cfg = dataclasses.replace(r_cfg, net=rm.bf16_net(tuple(r_cfg.hidden)))
     seg = p["segment"] if cfg.segment == "auto" else cfg.segment
     seed_steps = pick(cfg.seed_steps, "seed_steps")
     unsup = pick(cfg.unsup_steps, "unsup_steps") if p["unsup"] else 0

@@ -34,11 +34,12 @@ mjx_benches() {  # mjx_benches SECONDS: bench_mjx for walker and cheetah at 1024
 }
 syncer() {  # every 20 s: every run's logs (not checkpoints) into one archive, $OUT/sync.tgz (a call
   # returns only a few files, so one archive, not a folder per run; a call cut short still returns it)
-  while true; do sleep 20; tar czf /tmp/sync.tgz runs/*/*.json* 2>/dev/null && mv /tmp/sync.tgz $OUT/sync.tgz; done &
+  while true; do sleep 20; sync_once; done &
 }
+sync_once() { tar czf /tmp/sync.tgz runs/*/*.json* 2>/dev/null && mv /tmp/sync.tgz $OUT/sync.tgz; }
 syncer
 finish() {  # the last command of every script: stop the background jobs, pack $OUT into $OUT/out.tgz
   kill $(jobs -p) 2>/dev/null; sleep 1
-  tar czf /tmp/sync.tgz runs/*/*.json* 2>/dev/null && mv /tmp/sync.tgz $OUT/sync.tgz
+  sync_once
   (cd $OUT && tar czf /tmp/out.tgz . && find . -mindepth 1 -delete && mv /tmp/out.tgz .); true
 }
