@@ -98,14 +98,18 @@ def test_seed_axis_sharded_over_four_host_devices():
 
 
 def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
-    """``--seeds`` on 4 CPU devices: the fused SAC call runs with the seed axis sharded 4 ways."""
+    """``--seeds`` on 4 CPU devices: the fused SAC call runs with the seed axis sharded 4 ways, and
+    no program of the run holds a collective (seeds are independent; the XLA CPU client's in-process
+    all-reduce deadlocked CI, on 2 cores with 4 devices, when unstacking indexed the sharded result)."""
     import os
     import subprocess
     import sys
 
+    dump = tmp_path / "hlo"
+
     code = (
         "import os, sys, json\n"
-        "os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=4'\n"
+        f"os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=4 --xla_dump_to={dump}'\n"
         "import jax\n"
         "import varp_jax.train as T\n"
         "seen = []\n"
@@ -129,6 +133,11 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
     assert "OK" in res.stdout
     for s in range(4):
         assert (tmp_path / "sh" / f"s{s}" / "summary.json").exists()
+    texts = [p.read_text() for p in dump.glob("*after_optimizations.txt")]
+    assert any("_update_many_seeds" in t for t in texts)  # the dump holds the run's programs
+    coll = [p.name for p in dump.glob("*after_optimizations.txt")
+            if any(op in p.read_text() for op in (" all-reduce(", " all-gather(", " collective-permute("))]
+    assert not coll, coll
 
 
 def test_update_seeds_from_own_buffers_equals_per_seed_updates():

@@ -665,6 +665,11 @@ def _update_all(learners: list[Trainer], k_steps: int) -> None:
         else:  # seeds spread over the local devices (a mesh with a "seed" axis)
             args = jax.device_put((_stack([L.sac_state for L in learners]), _stack(datas), keys), sharding)
             stacked, m = _update_many_seeds(*args, cfg, k_steps)
+            # back onto the learners' device before unstacking: indexing a seed out of an array sharded
+            # on the seed axis compiles to an all-reduce per leaf (the XLA CPU client's in-process
+            # collectives can deadlock when there are fewer cores than devices); a device_put is a copy
+            (home,) = datas[0].obs.devices()  # the replay's (and the states') device
+            stacked, m = jax.device_put((stacked, m), home)
             states = _unstack(stacked, len(learners))
         for L, st in zip(learners, states, strict=True):
             L.sac_state = st
