@@ -10,7 +10,7 @@ import numpy as np
 
 from varp_jax import sac
 from varp_jax.config import RunConfig
-from varp_jax.train import _stack, _unstack, _update_many_seeds
+from varp_jax.train import _unstack
 
 
 def _data(key, n=256, d=5, a=2):
@@ -19,27 +19,6 @@ def _data(key, n=256, d=5, a=2):
     return sac.ReplayData(obs=jax.random.normal(k[0], (n, d)), act=act,
                           reward=jax.random.normal(k[2], (n,)), next_obs=jax.random.normal(k[3], (n, d)),
                           terminated=jnp.zeros((n,)), size=jnp.asarray(n, jnp.int32))
-
-
-def test_vmapped_update_equals_per_seed_updates():
-    cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
-    keys = jax.random.split(jax.random.PRNGKey(0), 6)
-    states = [sac.init(keys[i], 5, 2, cfg) for i in range(2)]
-    datas = [_data(keys[2 + i]) for i in range(2)]
-    upd_keys = [keys[4], keys[5]]
-    singles = []
-    for st, dt, k in zip(states, datas, upd_keys, strict=True):
-        st2, m = sac.update_many(jax.tree.map(jnp.copy, st), dt, k, cfg, 7)
-        singles.append((st2, m))
-    stacked, ms = _update_many_seeds(_stack(states), _stack(datas), jnp.stack(upd_keys), cfg, 7)
-    for (st2, m), sv, mv in zip(singles, _unstack(stacked, 2), _unstack(ms, 2), strict=True):
-        for x, y in zip(jax.tree.leaves(st2), jax.tree.leaves(sv), strict=True):
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
-        np.testing.assert_allclose(float(m.critic_loss), float(mv.critic_loss), rtol=2e-4)
-    # the two seeds really are different learners
-    a, b = _unstack(stacked, 2)
-    assert not np.allclose(np.asarray(jax.tree.leaves(a.actor_params)[0]),
-                           np.asarray(jax.tree.leaves(b.actor_params)[0]))
 
 
 def test_seeds_flag_writes_one_run_per_seed(tmp_path):
@@ -61,82 +40,104 @@ def test_seeds_flag_writes_one_run_per_seed(tmp_path):
     assert r3["episode_return"] != r4["episode_return"], "two seeds gave identical episodes"
 
 
-_SHARDED = r'''
+_PER_DEVICE = r'''
 import os, sys
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, os.getcwd())
 from tests.test_multiseed import _data
 from varp_jax import sac
-from varp_jax.train import _stack, _unstack, _update_many_seeds, seed_sharding
-assert jax.device_count() == 4
+from varp_jax.train import _unstack, _update_seeds, seed_devices, update_on_devices
+devs = jax.devices()
+assert len(devs) == 4
 cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
-keys = jax.random.split(jax.random.PRNGKey(1), 12)
-states = _stack([sac.init(keys[i], 5, 2, cfg) for i in range(4)])
-data = _stack([_data(keys[4 + i]) for i in range(4)])
-ukeys = jnp.stack(list(keys[8:12]))
-ref, _ = _update_many_seeds(jax.tree.map(jnp.copy, states), data, ukeys, cfg, 5)
-sh = seed_sharding(4)
-assert sh is not None and sh.mesh.shape["seed"] == 4
-out, _ = _update_many_seeds(*jax.device_put((states, data, ukeys), sh), cfg, 5)
-leaf = jax.tree.leaves(out.actor_params)[0]
-assert len(leaf.sharding.device_set) == 4, leaf.sharding
-for x, y in zip(jax.tree.leaves(ref), jax.tree.leaves(out)):
-    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
-assert seed_sharding(3).mesh.shape["seed"] == 3 and seed_sharding(2).mesh.shape["seed"] == 2
-print("OK sharded", len(leaf.sharding.device_set))
+keys = jax.random.split(jax.random.PRNGKey(1), 15)
+states = [sac.init(keys[i], 5, 2, cfg) for i in range(5)]
+datas = [_data(keys[5 + i], n=n) for i, n in enumerate((256, 100, 300, 64, 200))]
+ukeys = [keys[10 + i] for i in range(5)]
+ref, mref = _update_seeds([jax.tree.map(jnp.copy, s) for s in states], datas, jnp.stack(ukeys), cfg, 5)
+where = seed_devices(5)
+assert [d.id for d in where] == [0, 1, 2, 3, 0], where
+assert seed_devices(1) is None
+put = lambda tree, d: jax.device_put(tree, d)
+on = lambda trees: [put(t, d) for t, d in zip(trees, where)]
+out, ms = update_on_devices(on(states), on(datas), on(ukeys), where, cfg, 5)
+for i, d in enumerate(where):  # each seed's new state and metrics stay on its device
+    assert {x for leaf in jax.tree.leaves((out[i], ms[i])) for x in leaf.devices()} == {d}, (i, d)
+for i, (x, y) in enumerate(zip(ref, out)):
+    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
+for a, b in zip(_unstack(mref, 5), ms):
+    np.testing.assert_allclose(float(a.critic_loss), float(b.critic_loss), rtol=2e-4)
+print("OK per device", sorted({d.id for d in where}))
 '''
 
 
-def test_seed_axis_sharded_over_four_host_devices():
+def test_seeds_updated_on_their_own_devices():
+    """5 seeds on 4 host CPU devices: seed i on device i % 4, one call per device (device 0 vmaps
+    its two seeds), each result stays on its seed's device and equals the one-device update."""
     import subprocess
     import sys
 
-    res = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-c", _PER_DEVICE], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "OK sharded 4" in res.stdout
+    assert "OK per device [0, 1, 2, 3]" in res.stdout
+
+
+_END_TO_END = r'''
+import os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4 --xla_dump_to=" + sys.argv[1]
+import jax
+import varp_jax.train as T
+calls, placed = [], []
+orig_update, orig_run = T.update_on_devices, T.run_learners
+def spy_update(states, datas, keys, devices, cfg, k):
+    calls.append([sorted({d.id for x in jax.tree.leaves((st, dt)) for d in x.devices()})
+                  for st, dt in zip(states, datas)])
+    return orig_update(states, datas, keys, devices, cfg, k)
+def spy_run(learners, pool):
+    res = orig_run(learners, pool)
+    for L in learners:  # everything of a seed on its own device after the run, feedback included
+        arrays = jax.tree.leaves((L.sac_state, L.reward_state, L.key, L.replay._dev))
+        placed.append((L.device.id, sorted({d.id for x in arrays for d in x.devices()})))
+    return res
+T.update_on_devices, T.run_learners = spy_update, spy_run
+from experiments.run import main
+from varp_jax.config import RunConfig
+if __name__ == "__main__":
+    main(RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="0,1,2,3,4",
+                   out=sys.argv[2], progress=False, eval_episodes=1, eval_every=1000,
+                   checkpoint_every=1000, num_envs=1, compile_cache=""))
+    assert calls and all(c == [[0], [1], [2], [3], [0]] for c in calls), calls[:3]
+    assert placed == [(0, [0]), (1, [1]), (2, [2]), (3, [3]), (0, [0])], placed
+    print("OK", len(calls))
+'''
 
 
 def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
-    """``--seeds`` on 4 CPU devices: the fused SAC call runs with the seed axis sharded 4 ways, and
-    no program of the run holds a collective (seeds are independent; the XLA CPU client's in-process
-    all-reduce deadlocked CI, on 2 cores with 4 devices, when unstacking indexed the sharded result)."""
+    """``--seeds 0,1,2,3,4`` (PEBBLE) on 4 CPU devices: seed i lives on device i % 4 (SAC and reward
+    states, key, replay mirror) through SAC calls and feedback sessions, and no program of the run
+    holds a collective: the seeds are independent. (An earlier sharded path unstacked its result
+    with an all-reduce per leaf, and XLA's CPU all-reduce deadlocked CI on 2 cores.)"""
     import os
     import subprocess
     import sys
 
-    dump = tmp_path / "hlo"
-
-    code = (
-        "import os, sys, json\n"
-        f"os.environ['XLA_FLAGS'] = '--xla_force_host_platform_device_count=4 --xla_dump_to={dump}'\n"
-        "import jax\n"
-        "import varp_jax.train as T\n"
-        "seen = []\n"
-        "orig = T._update_many_seeds\n"
-        "def spy(states, data, keys, cfg, k):\n"
-        "    seen.append(len(jax.tree.leaves(states.actor_params)[0].sharding.device_set))\n"
-        "    return orig(states, data, keys, cfg, k)\n"
-        "T._update_many_seeds = spy\n"
-        "from experiments.run import main\n"
-        "from varp_jax.config import RunConfig\n"
-        f"out = {str(tmp_path / 'sh')!r}\n"
-        "main(RunConfig(task='cheetah', method='sac', small=True, steps=1000, seeds='0,1,2,3', out=out,\n"
-        "               progress=False, eval_episodes=1, eval_every=1000, checkpoint_every=1000,\n"
-        "               num_envs=1, compile_cache=''))\n"
-        "assert seen and set(seen) == {4}, seen\n"
-        "print('OK', len(seen))\n"
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
-                         cwd=os.getcwd())
+    dump, out = tmp_path / "hlo", tmp_path / "pd"
+    script = tmp_path / "e2e.py"
+    script.write_text(_END_TO_END)
+    res = subprocess.run([sys.executable, str(script), str(dump), str(out)], capture_output=True, text=True,
+                         timeout=600, cwd=os.getcwd(), env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert res.returncode == 0, res.stderr[-3000:]
     assert "OK" in res.stdout
-    for s in range(4):
-        assert (tmp_path / "sh" / f"s{s}" / "summary.json").exists()
-    texts = [p.read_text() for p in dump.glob("*after_optimizations.txt")]
-    assert any("_update_many_seeds" in t for t in texts)  # the dump holds the run's programs
-    coll = [p.name for p in dump.glob("*after_optimizations.txt")
-            if any(op in p.read_text() for op in (" all-reduce(", " all-gather(", " collective-permute("))]
+    for s in range(5):
+        run = out / f"s{s}"
+        assert (run / "summary.json").exists() and (run / "labels.jsonl").read_text().strip()
+    files = sorted(dump.glob("*after_optimizations.txt"))
+    texts = [p.read_text() for p in files]
+    assert any("_update_seeds" in t for t in texts) and any("update_many" in t for t in texts)
+    coll = [p.name for p, t in zip(files, texts, strict=True)
+            if any(op in t for op in (" all-reduce(", " all-gather(", " collective-permute("))]
     assert not coll, coll
 
 

@@ -8,6 +8,7 @@ pre-training runs between the seed steps and the first feedback session.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -168,9 +169,16 @@ def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: 
 class Trainer:
     """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
 
-    def __init__(self, r: Resolved, pool: EnvPool | None = None, labeller: Any = None):
+    device: jax.Device | None = None  # see __init__; subclasses that skip __init__ keep the default
+
+    def __init__(self, r: Resolved, pool: EnvPool | None = None, labeller: Any = None,
+                 device: jax.Device | None = None):
         """``pool``: a pool shared with other seeds (see :class:`MultiSeedTrainer`); ``None``
         makes this run's own pool of ``num_envs`` environments.
+
+        ``device``: where this run's SAC and reward states, replay mirror and preference arrays live
+        and its device calls run (:meth:`on_device`); ``None``: JAX's default device. ``--seeds``
+        on several local devices gives each seed one (:func:`seed_devices`).
 
         ``labeller``: your own :class:`~varp_jax.labelling.base.Labeller` (any object with ``name``,
         ``needs_images`` and ``label(pairs) -> labels``) instead of the one ``r.labeller`` names;
@@ -181,16 +189,18 @@ class Trainer:
         if labeller is not None:
             r = with_labeller(r, labeller)
         self.r = r
+        self.device = device
         self.out = Path(r.out)
         self.pref_based = r.run.method != "sac"
         self._own_pool = pool is None
         self.pool = pool if pool is not None else _make_pool([r])
         d, a = self.pool.obs_dim, self.pool.act_dim
         self.obs_dim, self.act_dim = d, a
-        self.key = jax.random.PRNGKey(r.run.seed)
-        self.key, k1, k2 = jax.random.split(self.key, 3)
-        self.sac_state = sac.init(k1, d, a, r.sac)
-        self.reward_state = rm.init(k2, d, a, r.reward)
+        with self.on_device():
+            self.key = jax.random.PRNGKey(r.run.seed)
+            self.key, k1, k2 = jax.random.split(self.key, 3)
+            self.sac_state = sac.init(k1, d, a, r.sac)
+            self.reward_state = rm.init(k2, d, a, r.reward)
         self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
         self._init_host_side(labeller)
         if r.host_actor:  # the host actor's own key stream (its sampling noise), on the CPU
@@ -228,6 +238,12 @@ class Trainer:
         self.act_key: jax.Array | None = None  # host actor only
         self.actor_host: Any = None  # host actor only: the CPU copy of the policy's parameters
         self.actor_host_step = 0
+
+    def on_device(self) -> contextlib.AbstractContextManager:
+        """``jax.default_device(self.device)`` (nothing when ``device`` is ``None``): arrays made and
+        calls run inside it land on this run's device. Placement only: an array that strays to
+        another device is copied back when used, never wrong."""
+        return _on(self.device)
 
     # ------------------------------------------------------------------ state for checkpoints
     def jax_state(self) -> dict[str, Any]:
@@ -538,13 +554,6 @@ def _unstack(tree: Any, n: int) -> list[Any]:
     return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(n)]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_steps"), donate_argnums=(0,))
-def _update_many_seeds(states: sac.SACState, data: sac.ReplayData, keys: jax.Array, cfg: sac.SACConfig,
-                       num_steps: int) -> tuple[sac.SACState, sac.SACMetrics]:
-    """``sac.update_many`` vmapped over a leading seed axis of states, replay data and keys."""
-    return jax.vmap(lambda st, d, k: sac.update_many_fn(st, d, k, cfg, num_steps))(states, data, keys)
-
-
 @jax.jit
 def _act_and_split(state: sac.SACState, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``sac.act`` with the learner's key split inside the same device call: exactly what
@@ -559,10 +568,11 @@ def _update_seeds(states: list[sac.SACState], datas: list[sac.ReplayData], keys:
                   cfg: sac.SACConfig, num_steps: int) -> tuple[list[sac.SACState], sac.SACMetrics]:
     """``sac.update_many`` for S seeds in one device call, each seed sampling from its OWN buffer:
     per step the S batches are gathered (``[S, batch]`` rows) and one vmapped ``_update`` runs on
-    them. Unlike stacking the replay data for ``_update_many_seeds`` (a copy of every seed's whole
-    buffer at each call: 1.7 GB for 5 MetaWorld seeds at 1M transitions), nothing but the batches
-    moves. The states are stacked and unstacked inside the call. Same keys and results as S calls
-    of ``sac.update_many``; metrics are ``[S]``. Single device (see :func:`seed_sharding`)."""
+    them. Unlike stacking the replay data and vmapping ``update_many`` (a copy of every seed's
+    whole buffer at each call: 1.7 GB for 5 MetaWorld seeds at 1M transitions), nothing but the
+    batches moves. The states are stacked and unstacked inside the call. Same keys and results as S calls
+    of ``sac.update_many``; metrics are ``[S]``. One device: the seeds' arrays must be on one
+    device (``--seeds`` over several devices makes one call per device, :func:`seed_devices`)."""
     n = len(states)
     stacked = _stack(states)
     step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_steps))(keys), 0, 1)  # [K, S]
@@ -603,15 +613,48 @@ def _host() -> jax.Device:
     return jax.devices("cpu")[0]
 
 
-def seed_sharding(num_seeds: int) -> jax.sharding.NamedSharding | None:
-    """Sharding of a leading seed axis over the local devices: a 1-D mesh ``("seed",)`` of the
-    largest number of devices that divides ``num_seeds``; ``None`` with one device."""
+def seed_devices(num_seeds: int) -> list[jax.Device] | None:
+    """The device of each of ``num_seeds`` seeds: seed ``i`` on local device ``i % D`` (D local
+    devices); ``None`` with one device or one seed (everything on the default device)."""
     devices = jax.local_devices()
-    d = max(k for k in range(1, min(len(devices), num_seeds) + 1) if num_seeds % k == 0)
-    if d < 2:
+    if len(devices) < 2 or num_seeds < 2:
         return None
-    mesh = jax.sharding.Mesh(np.asarray(devices[:d]), ("seed",))
-    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    return [devices[i % len(devices)] for i in range(num_seeds)]
+
+
+def _by_device(devices: list[jax.Device | None]) -> list[list[int]]:
+    """Indices grouped by device, in order of first appearance."""
+    groups: dict[Any, list[int]] = {}
+    for i, dev in enumerate(devices):
+        groups.setdefault(dev, []).append(i)
+    return list(groups.values())
+
+
+def _on(device: jax.Device | None) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext() if device is None else jax.default_device(device)
+
+
+def update_on_devices(states: list[sac.SACState], datas: list[sac.ReplayData], keys: list[jax.Array],
+                      devices: list[jax.Device | None], cfg: sac.SACConfig, num_steps: int
+                      ) -> tuple[list[sac.SACState], list[sac.SACMetrics]]:
+    """``num_steps`` fused SAC updates of S seeds, seed ``i`` (its state and its own replay data) on
+    ``devices[i]`` (``None``: the default device). One call per device: ``sac.update_many`` for a
+    seed alone there, else :func:`_update_seeds` (vmapped, each seed sampling from its own buffer);
+    every call is dispatched before any result is read, so several devices run at the same time.
+    The seeds are independent, so no call communicates with another device. Donates the states."""
+    out: list[Any] = [None] * len(states)
+    metrics: list[Any] = [None] * len(states)
+    for g in _by_device(devices):
+        with _on(devices[g[0]]):
+            if len(g) == 1:
+                (i,) = g
+                out[i], metrics[i] = sac.update_many(states[i], datas[i], keys[i], cfg, num_steps)
+                continue
+            new, m = _update_seeds([states[i] for i in g], [datas[i] for i in g],
+                                   jnp.stack([keys[i] for i in g]), cfg, num_steps)
+            for i, st, mi in zip(g, new, _unstack(m, len(g)), strict=True):
+                out[i], metrics[i] = st, mi
+    return out, metrics
 
 
 def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
@@ -631,50 +674,46 @@ def _act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
         act, L.key = _act_and_split(L.sac_state, jnp.asarray(obs[0]), L.key)
         return np.asarray(act)[None]
     spec = learners[0].sac_state.actor_spec
-    act, keys = _act_and_split_seeds([L.sac_state.actor_params for L in learners], jnp.asarray(obs),
-                                     [L.key for L in learners], spec)
-    for L, k in zip(learners, keys, strict=True):
-        L.key = k
-    return np.asarray(act)
+    out = np.empty((len(learners), *obs.shape[1:-1], learners[0].act_dim), np.float32)
+    groups = _by_device([L.device for L in learners])
+    acts = []
+    for g in groups:  # one call per device, all dispatched before any is read
+        with learners[g[0]].on_device():
+            act, keys = _act_and_split_seeds([learners[i].sac_state.actor_params for i in g],
+                                             jnp.asarray(obs[g]), [learners[i].key for i in g], spec)
+        for i, k in zip(g, keys, strict=True):
+            learners[i].key = k
+        acts.append(act)
+    for g, act in zip(groups, acts, strict=True):
+        out[g] = np.asarray(act)
+    return out
 
 
 def _update_all(learners: list[Trainer], k_steps: int) -> None:
-    """One fused SAC call of ``k_steps`` updates for every seed (vmapped when several). Waits for it
-    and checks its losses (:meth:`Trainer.collect_updates`), or with ``async_updates`` leaves it
-    running and checks the call before instead."""
+    """One fused SAC call of ``k_steps`` updates per device for the seeds there (vmapped when
+    several, :func:`update_on_devices`). Waits for it and checks its losses
+    (:meth:`Trainer.collect_updates`), or with ``async_updates`` leaves it running and checks the
+    call before instead."""
     wait = not learners[0].r.run.async_updates
     for L in learners:
         L.collect_updates()  # async: the call before (usually done by now); sync: nothing pending
+    datas = []
     for L in learners:
-        phase = L._phase_reward()
-        if phase == "entropy":
-            L._relabel_entropy()
-        elif phase == "learned":  # the transitions added since the last update get r_hat(s, a)
-            L.replay.label_new(Partial(L._predict, L.reward_state.params))
-    datas = [L.replay.data(use_true_reward=not L.pref_based) for L in learners]
-    cfg = learners[0].r.sac
-    if len(learners) == 1:
-        L = learners[0]
-        L.sac_state, m = sac.update_many(L.sac_state, datas[0], L._split(), cfg, k_steps)
-        metrics = [m]
-    else:
-        keys = jnp.stack([L._split() for L in learners])
-        sharding = seed_sharding(len(learners))
-        if sharding is None:  # one device: each seed samples from its own buffer, nothing stacked
-            states, m = _update_seeds([L.sac_state for L in learners], datas, keys, cfg, k_steps)
-        else:  # seeds spread over the local devices (a mesh with a "seed" axis)
-            args = jax.device_put((_stack([L.sac_state for L in learners]), _stack(datas), keys), sharding)
-            stacked, m = _update_many_seeds(*args, cfg, k_steps)
-            # back onto the learners' device before unstacking: indexing a seed out of an array sharded
-            # on the seed axis compiles to an all-reduce per leaf (the XLA CPU client's in-process
-            # collectives can deadlock when there are fewer cores than devices); a device_put is a copy
-            (home,) = datas[0].obs.devices()  # the replay's (and the states') device
-            stacked, m = jax.device_put((stacked, m), home)
-            states = _unstack(stacked, len(learners))
-        for L, st in zip(learners, states, strict=True):
-            L.sac_state = st
-        metrics = _unstack(m, len(learners))
-    for L, mi in zip(learners, metrics, strict=True):
+        with L.on_device():
+            phase = L._phase_reward()
+            if phase == "entropy":
+                L._relabel_entropy()
+            elif phase == "learned":  # the transitions added since the last update get r_hat(s, a)
+                L.replay.label_new(Partial(L._predict, L.reward_state.params))
+            datas.append(L.replay.data(use_true_reward=not L.pref_based))
+    keys = []
+    for L in learners:
+        with L.on_device():
+            keys.append(L._split())
+    states, metrics = update_on_devices([L.sac_state for L in learners], datas, keys,
+                                        [L.device for L in learners], learners[0].r.sac, k_steps)
+    for L, st, mi in zip(learners, states, metrics, strict=True):
+        L.sac_state = st
         L._sac_pending = mi
         if wait:
             L.collect_updates()
@@ -686,7 +725,8 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
     r = learners[0].r
     S, n = len(learners), r.num_envs
     for L in learners:
-        L.maybe_resume()
+        with L.on_device():
+            L.maybe_resume()
     if len({L.step for L in learners}) != 1:
         raise RuntimeError(f"seeds resumed at different steps {[L.step for L in learners]}; resume them "
                            f"one by one")
@@ -709,7 +749,10 @@ def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:
     """After a signal (see :class:`GracefulStop`): checkpoint every learner and raise."""
     if stop.signame is None:
         return
-    paths = [str(L.checkpoint_now()) for L in learners]
+    paths = []
+    for L in learners:
+        with L.on_device():
+            paths.append(str(L.checkpoint_now()))
     for L in learners:
         L.log.write("events", {"step": L.step, "event": "interrupted", "signal": stop.signame})
     raise RunInterrupted(learners[0].step, stop.signame, paths)
@@ -735,7 +778,8 @@ def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int,
             L.replay.add(obs[s], act[s], res.next_obs[sl], res.reward[sl], res.terminated[sl],
                          res.truncated[sl])
         for i, rec in res.episodes:
-            learners[i // n]._end_episode(rec)
+            with learners[i // n].on_device():
+                learners[i // n]._end_episode(rec)
         lead._timed("store", tc)
         obs = res.obs.reshape(S, n, -1)
         pending += n
@@ -750,19 +794,22 @@ def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int,
         for L in learners:
             if L is not lead:
                 L.timers = lead.timers
-            L.after_step(L.sac_info, t0, s0, bar if L is lead else None)
+            with L.on_device():
+                L.after_step(L.sac_info, t0, s0, bar if L is lead else None)
         if pending == 0 or lead.step < r.seed_steps:  # safe point: no SAC updates owed to past steps
             _stop_if_asked(learners, stop)
 
 
 class MultiSeedTrainer:
     """Several seeds of one configuration in one process: one pool with every seed's environments,
-    the SAC states stacked on a seed axis and updated with ``jax.vmap``; one run directory per seed."""
+    the SAC states updated in one ``jax.vmap``-ed call per device (each seed on its own device when
+    there are several, :func:`seed_devices`); one run directory per seed."""
 
     def __init__(self, rs: list[Resolved]):
         self.rs = rs
         self.pool = _make_pool(rs)
-        self.learners = [Trainer(r, pool=self.pool) for r in rs]
+        devices = seed_devices(len(rs)) or [None] * len(rs)
+        self.learners = [Trainer(r, pool=self.pool, device=dev) for r, dev in zip(rs, devices, strict=True)]
 
     def run(self) -> list[dict[str, Any]]:
         try:
