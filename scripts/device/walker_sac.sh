@@ -1,12 +1,7 @@
 # bash scripts/device/walker_sac.sh [SECONDS=570]: walker SAC on the true reward, 500k steps, CPU backend,
 # alone on the card (curve + the "500k locomotion steps in < 5 min" timing), then bench_sac in what is left.
 LIM=${1:-570}; source scripts/device/pre.sh
-memlog $OUT/mem_walker.txt; M=$!
-T0=$(date +%s)
-timeout $(( $(left) - 25 )) python3 -m experiments.run --task walker --method sac --out runs/walker-sac-s0 --resume > $OUT/walker.log 2>&1
-echo "walker rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker.log
-kill $M; save runs/walker-sac-s0 walker
-tr '\r' '\n' < $OUT/walker.log | grep -v "^ *$" | tail -3; tail -2 runs/walker-sac-s0/eval.jsonl
+sac_alone walker 25
 [ $(left) -gt 40 ] && timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_sac --full --settings metaworld --ks 1 100 1000 --unroll 1 8 2>&1 | tee $OUT/bench_sac.log | tail -20
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
 finish
