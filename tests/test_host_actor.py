@@ -7,6 +7,7 @@ policy acts when, that every update still runs on the same data, checkpoints and
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -154,3 +155,52 @@ def test_several_seeds_with_the_host_actor_and_async_updates(tmp_path: Path,
     assert {done - host for x in seen for host, done in x if done >= 2 * k} == {k}
     a, b = (np.asarray(jax.tree.leaves(L.actor_host)[0]) for L in ms.learners)
     assert not np.allclose(a, b)
+
+
+def test_async_eval_writes_the_same_rows_and_overlaps_training(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--async-eval``: the evaluations run in a thread while training goes on (the loop has moved on
+    by the time one ends), and eval.jsonl holds exactly the rows of the same run without it."""
+    spans: list[tuple[int, int]] = []
+    real = train_mod.Trainer._eval_episodes
+
+    def spy(self, policy):
+        start = self.step
+        out = real(self, policy)
+        spans.append((start, self.step))
+        return out
+
+    monkeypatch.setattr(train_mod.Trainer, "_eval_episodes", spy)
+    cfg = dict(steps=STEPS, host_actor=True, eval_every=500, checkpoint_every=1000)
+    make_trainer(resolve(small_cfg(tmp_path / "sync", "sac", **cfg))).run()
+    n_sync = len(spans)
+    make_trainer(resolve(small_cfg(tmp_path / "async", "sac", async_eval=True, **cfg))).run()
+    rows = lambda d: [{k: v for k, v in r.items() if k != "time"}
+                      for r in read_jsonl(tmp_path / d / "eval.jsonl")]
+    sync, asyn = rows("sync"), rows("async")
+    assert [r["step"] for r in sync] == list(range(500, STEPS + 1, 500))
+    assert asyn == sync
+    assert all(a == b for a, b in spans[:n_sync])  # the foreground loop waits for every evaluation
+    assert any(b > a for a, b in spans[n_sync:])  # the background one: training went on meanwhile
+    assert spans[-1][0] == spans[-1][1] == STEPS  # the last step's evaluation runs in the foreground
+
+
+def test_async_eval_in_flight_when_the_run_died_is_run_again_on_resume(tmp_path: Path) -> None:
+    """A checkpoint written just before its step's evaluation starts holds that step: when the run
+    dies (SIGKILL) before that row is written, the resumed run evaluates it first."""
+    out = tmp_path / "run"
+    cfg = dict(steps=STEPS, host_actor=True, async_eval=True, eval_every=500, checkpoint_every=1000)
+    make_trainer(resolve(small_cfg(out, "sac", **cfg))).run()
+    # back to the step-2000 checkpoint, as if killed while evaluating step 2000
+    shutil.rmtree(out / "checkpoints" / "step_000003000")
+    (out / "checkpoints" / "LATEST").write_text("step_000002000")
+    rows = read_jsonl(out / "eval.jsonl")
+    (out / "eval.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows if r["step"] < 2000))
+    t = make_trainer(resolve(small_cfg(out, "sac", resume=True, **cfg)))
+    assert t.run()["steps"] == STEPS
+    assert [r["step"] for r in read_jsonl(out / "eval.jsonl")] == list(range(500, STEPS + 1, 500))
+
+
+def test_async_eval_needs_the_host_actor(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--async-eval .* --host-actor"):
+        resolve(small_cfg(tmp_path, "sac", async_eval=True, host_actor=False))

@@ -82,6 +82,11 @@ class RunConfig:
     (useful with the host actor): those steps act with the policy of the call before, so the policy lags
     the data by one more call (at most 2 * update_every pool steps instead of update_every). The
     updates and the data they see are unchanged. Off: B-Pref's order, no extra lag."""
+    async_eval: bool = False
+    """Run each evaluation in a background thread (its episodes step in the evaluation pool's own worker
+    processes) while training goes on, instead of stopping the loop for it. Needs the host actor: the
+    evaluated policy is the host actor's copy at the evaluation's step, so the eval rows are the same
+    as without it. A checkpoint waits for an evaluation in flight; the last step's runs in the foreground."""
     eval_every: int | None = None
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10

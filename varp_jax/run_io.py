@@ -163,6 +163,17 @@ class MetricsLog:
                 if isinstance(v, int | float) and k not in ("step", "time") and np.isfinite(v):
                     self._tb.add_scalar(f"{kind}/{k}", v, row["step"])
 
+    def read(self, kind: str) -> list[dict[str, Any]]:
+        """The rows of ``<kind>.jsonl`` so far (none without the file; a torn line is skipped)."""
+        path = self.out / f"{kind}.jsonl"
+        rows = []
+        for line in path.read_text().splitlines() if path.exists() else []:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return rows
+
     def truncate_after(self, step: int) -> None:
         """Drop rows logged after ``step`` (a resumed run re-logs them; nothing is duplicated)."""
         for path in self.out.glob("*.jsonl"):

@@ -14,6 +14,8 @@ import functools
 import json
 import os
 import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -143,6 +145,9 @@ def resolve(cfg: RunConfig) -> Resolved:
     host_actor = (jax.default_backend() != "cpu") if cfg.host_actor is None else cfg.host_actor
     if cfg.backend == "mjx":
         host_actor = False  # the MJX loop acts inside its own device call
+    if cfg.async_eval and not host_actor:
+        raise ValueError("--async-eval evaluates the host actor's copy of the policy: add --host-actor "
+                         "(the MJX backend evaluates inside its own device call: drop --async-eval)")
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
@@ -232,6 +237,9 @@ class Trainer:
         self.last_reward_info: dict[str, float] = {}
         self._eval_pool: EnvPool | None = None
         self._eval_obs: np.ndarray | None = None
+        self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
+        self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
+        self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
         self.timers: dict[str, float] = {}
         self.sac_info: dict[str, float] = {}  # the losses of the last SAC call that was checked
         self._sac_pending: Any = None  # the metrics of a SAC call still on the device (not checked)
@@ -269,7 +277,8 @@ class Trainer:
                 "prefs": self.prefs.state_dict(copy=False), "schedule": self.schedule.state_dict(),
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self._recent_on_host()[-100:],
-                "act_key": None if self.act_key is None else np.asarray(self.act_key)}
+                "act_key": None if self.act_key is None else np.asarray(self.act_key),
+                "eval_owed": self._eval_owed}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
         self.step, self.episodes = int(host["step"]), int(host["episodes"])
@@ -280,6 +289,7 @@ class Trainer:
         if "metrics_rng" in host:  # absent in checkpoints written before it existed
             self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
+        self._eval_owed = host.get("eval_owed")  # absent in checkpoints written before --async-eval
 
     def _recent_on_host(self) -> list[dict[str, Any]]:
         """``recent`` with the learned returns (device scalars until needed, so that an episode's end
@@ -397,19 +407,51 @@ class Trainer:
 
     def evaluate(self) -> dict[str, float]:
         """``eval_episodes`` episodes with the deterministic policy in a separate pool."""
+        self.finish_eval()  # an evaluation in flight (--async-eval) uses the pool: it goes first
         self.collect_updates()  # no evaluation of a policy whose losses were not checked
-        n = self.r.run.eval_episodes
+        self._ensure_eval_pool()
+        return self._eval_episodes(self._eval_policy())
+
+    def start_eval(self) -> None:
+        """``--async-eval``: start :meth:`evaluate` of the current policy in the evaluation thread; its
+        row is written by :meth:`finish_eval` (at a later step, or when a checkpoint or the end needs it)."""
+        self.finish_eval()
+        self.collect_updates()  # the host actor is now the policy of this step
+        self._ensure_eval_pool()
+        if self._eval_exec is None:
+            self._eval_exec = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"eval-{self.r.run.seed}")
+        self._eval_future = (self.step, self._eval_exec.submit(self._eval_episodes, self._eval_policy()))
+
+    def finish_eval(self, wait: bool = True) -> None:
+        """Write the row of the evaluation in flight (``--async-eval``) once it is done (``wait=False``:
+        only if it is done already). An error in it is raised here."""
+        if self._eval_future is None or (not wait and not self._eval_future[1].done()):
+            return
+        (step, fut), self._eval_future = self._eval_future, None
+        self.log.write("eval", {"step": step, **fut.result()})
+
+    def _ensure_eval_pool(self) -> None:
         if self._eval_pool is None:  # one pool for the whole run; seeds differ from training's
+            n = self.r.run.eval_episodes
             self._eval_pool = EnvPool(self.r.task, n, seed=self.r.run.seed * 10_000 + 5_000, keep_obs=False,
                                       num_workers=min(n, 4))
-        pool = self._eval_pool
+
+    def _eval_policy(self) -> Callable[[np.ndarray], np.ndarray]:
+        """The deterministic policy as it is now: the host actor's parameters of this step (a
+        snapshot: later SAC calls replace ``actor_host``, they do not change it), else the device's."""
+        if self.r.host_actor:  # collect_updates brought it up to date
+            params, spec = self.actor_host, self.sac_state.actor_spec
+            return lambda obs: np.asarray(_act_deterministic(params, obs, spec))
+        return lambda obs: np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(),
+                                              deterministic=True))
+
+    def _eval_episodes(self, policy: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
+        """``eval_episodes`` episodes of ``policy`` in the evaluation pool (only this touches it)."""
+        n, pool = self.r.run.eval_episodes, self._eval_pool
         obs = pool.reset() if self._eval_obs is None else self._eval_obs
         done: dict[int, Any] = {}
         while len(done) < n:  # pools auto-reset, so the next evaluation starts on fresh episodes
-            if self.r.host_actor:  # collect_updates brought it up to date
-                act = np.asarray(_act_deterministic(self.actor_host, obs, self.sac_state.actor_spec))
-            else:
-                act = np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(), deterministic=True))
+            act = policy(obs)
             res = pool.step(act)
             for i, rec in res.episodes:
                 done.setdefault(i, rec)
@@ -435,6 +477,15 @@ class Trainer:
 
     def close(self) -> None:
         """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
+        if self._eval_future is not None:  # a finished evaluation is kept; one that failed is not
+            step = self._eval_future[0]
+            try:
+                self.finish_eval()
+            except Exception as e:  # closing, maybe after another error: report it and go on
+                print(f"the evaluation at step {step:,} failed: {e!r}")
+        if self._eval_exec is not None:
+            self._eval_exec.shutdown(wait=True)
+            self._eval_exec = None
         if self._own_pool:
             self.pool.close()
         if self._eval_pool is not None:
@@ -460,6 +511,9 @@ class Trainer:
         self.log.truncate_after(self.step)
         if resumed:
             self.log.write("events", {"step": self.step, "event": "resumed"})
+        owed, self._eval_owed = self._eval_owed, None
+        if owed is not None and owed not in {row["step"] for row in self.log.read("eval")}:
+            self.log.write("eval", {"step": owed, **self.evaluate()})  # it was in flight when the run died
 
     def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar,
                    prev: int | None = None) -> None:
@@ -477,15 +531,30 @@ class Trainer:
             self.log.write("metrics", row)
             if bar is not None:
                 bar.set_postfix_str(_postfix(row))
-        if self.step // r.eval_every != (self.step - n) // r.eval_every or last:
+        self.finish_eval(wait=False)  # --async-eval: the row of an evaluation that has finished
+        eval_due = self.step // r.eval_every != (self.step - n) // r.eval_every or last
+        ckpt_due = self.step // r.checkpoint_every != (self.step - n) // r.checkpoint_every or last
+        if eval_due and r.run.async_eval and not last:
+            if ckpt_due:  # first, so that the evaluation overlaps the steps after it
+                self._eval_owed = self.step  # held by the checkpoint: a resume from it evaluates again
+                self.checkpoint_now()
+                self._eval_owed = None
+            tc = time.perf_counter()
+            self.start_eval()
+            self._timed("eval", tc)
+            return
+        if eval_due:
             tc = time.perf_counter()
             self.log.write("eval", {"step": self.step, **self.evaluate()})
             self._timed("eval", tc)
-        if self.step // r.checkpoint_every != (self.step - n) // r.checkpoint_every or last:
+        if ckpt_due:
             self.checkpoint_now()
 
     def checkpoint_now(self) -> Path:
         """Write a checkpoint at the current step unless the latest one is already there."""
+        tc = time.perf_counter()
+        self.finish_eval()  # the eval rows of earlier steps are written before it
+        self._timed("eval", tc)
         self.collect_updates()  # a checkpoint holds no unchecked SAC state (the NaN guard)
         latest = self.ckpt.latest()
         if latest is not None and latest.name == f"step_{self.step:09d}":
