@@ -7,8 +7,10 @@ never mix. Quick default: ``--small`` nets for 2,000 steps on cheetah and soccer
 walker, cheetah) for 100,000 steps. ``--tasks``, ``--steps``, ``--method`` override. ``--modes``
 runs each task once per way of acting and updating (``device``: the policy acts on JAX's default
 device and every SAC call is waited for; ``host``: a CPU copy of the policy acts; ``async``: host actor
-and SAC calls left running while the next pool steps are collected; ``auto``: the run's default), so
-one command gives their ratios on one machine.
+and SAC calls left running while the next pool steps are collected; ``async-eval``: that, and the
+evaluations in a background thread; ``auto``: the run's default), so one command gives their ratios
+on one machine. ``--eval-every`` sets the evaluations' interval (default: the preset's, so short
+runs evaluate only at their end).
 
 Per task it reports the loop's ``steps_per_s`` (the trainer's own figure from its last metrics row:
 steps since the loop started over wall time, so start-up is excluded), the subprocess wall time
@@ -42,18 +44,21 @@ from benchmarks.common import PeakTreeRSS, print_table, write_json
 PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
 STAGES = ("act", "env", "store", "sac", "feedback", "eval", "checkpoint")
 MODES = {"auto": dict(host_actor=None), "device": dict(host_actor=False), "host": dict(host_actor=True),
-         "async": dict(host_actor=True, async_updates=True)}
+         "async": dict(host_actor=True, async_updates=True),
+         "async-eval": dict(host_actor=True, async_updates=True, async_eval=True)}
 
 
 def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, run_dir: str,
-           result: str, mode: str = "auto", num_workers: int | None = None) -> None:
+           result: str, mode: str = "auto", num_workers: int | None = None,
+           eval_every: int | None = None) -> None:
     """Run one training in this process and write what the parent reports to ``result``."""
     from experiments.run import main as run_main
     from varp_jax.config import RunConfig
 
     cfg = RunConfig(task=task, method=method, labeller="scripted", steps=steps, small=small,
                     out=run_dir, progress=False, eval_episodes=eval_episodes,
-                    log_every=max(steps // 4, 1), num_workers=num_workers, **MODES[mode])
+                    log_every=max(steps // 4, 1), num_workers=num_workers, eval_every=eval_every,
+                    **MODES[mode])
     t0 = time.perf_counter()
     with PeakTreeRSS(0.5) as mem:
         summary = run_main(cfg)
@@ -73,13 +78,15 @@ def _child(task: str, method: str, steps: int, small: bool, eval_episodes: int, 
 
 
 def run_task(task: str, method: str, steps: int, small: bool, eval_episodes: int,
-             work: Path, mode: str = "auto", num_workers: int | None = None) -> dict[str, Any]:
+             work: Path, mode: str = "auto", num_workers: int | None = None,
+             eval_every: int | None = None) -> dict[str, Any]:
     run_dir, result = work / f"{task}-{mode}-run", work / f"{task}-{mode}.json"
     shutil.rmtree(run_dir, ignore_errors=True)  # a --keep rerun starts a fresh run, not a resume
     cmd = [sys.executable, "-m", "benchmarks.bench_end_to_end", "--child", task, "--method", method,
            "--steps", str(steps), "--eval-episodes", str(eval_episodes), "--run-dir", str(run_dir),
            "--result", str(result), "--modes", mode, "--small" if small else "--no-small"] \
-        + ([] if num_workers is None else ["--num-workers", str(num_workers)])
+        + ([] if num_workers is None else ["--num-workers", str(num_workers)]) \
+        + ([] if eval_every is None else ["--eval-every", str(eval_every)])
     print(f"-- {task}: {' '.join(cmd[1:])}", flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd)
@@ -116,6 +123,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--num-workers", type=int, default=None,
                    help="env worker processes of the training pool (default: the run's, one per core)")
+    p.add_argument("--eval-every", type=int, default=None, help="steps between evaluations (default: preset)")
     p.add_argument("--modes", nargs="*", default=["auto"], choices=list(MODES),
                    help="ways of acting/updating to run each task with (see the module docstring)")
     p.add_argument("--out", default="runs/benchmarks", help="directory of bench_end_to_end.json")
@@ -129,19 +137,19 @@ def main(argv: list[str] | None = None) -> None:
     episodes = args.eval_episodes or (10 if args.full else 1)
     if args.child:
         _child(args.child, args.method, steps, small, episodes, args.run_dir, args.result, args.modes[0],
-               args.num_workers)
+               args.num_workers, args.eval_every)
         return
     tasks = args.tasks or (list(PAPER_TASKS) if args.full else ["cheetah", "soccer"])
     Path(args.out).mkdir(parents=True, exist_ok=True)
     if args.keep:
         work = Path(args.out) / "end_to_end_runs"
         work.mkdir(exist_ok=True)
-        rows = [run_task(t, args.method, steps, small, episodes, work, m, args.num_workers)
+        rows = [run_task(t, args.method, steps, small, episodes, work, m, args.num_workers, args.eval_every)
                 for t in tasks for m in args.modes]
     else:
         with tempfile.TemporaryDirectory(prefix="varp_e2e_") as tmp:
-            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp), m, args.num_workers)
-                    for t in tasks for m in args.modes]
+            rows = [run_task(t, args.method, steps, small, episodes, Path(tmp), m, args.num_workers,
+                             args.eval_every) for t in tasks for m in args.modes]
     brief = [{k: r[k] for k in ("task", "mode", "num_envs", "steps", "steps_per_s", "process_wall_s")}
              | {f"%{s}": r[f"pct_{s}"] for s in (*STAGES, "other")}
              | {"peak_rss_all_mb": r["rss_tree_peak_mb"]} for r in rows]
@@ -149,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
                        f"{'--small' if small else 'real presets'}, {steps:,} steps "
                        f"(stage shares in % of the loop's wall time)")
     write_json("bench_end_to_end", rows, out_dir=args.out, full=args.full, method=args.method,
-               small=small, steps=steps, modes=args.modes)
+               small=small, steps=steps, modes=args.modes, eval_every=args.eval_every)
 
 
 if __name__ == "__main__":
