@@ -25,6 +25,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tyro
 
+from varp_jax.run_io import read_jsonl
+
 FIGSIZE = (6.4, 4.0)  # inches
 DPI = 100  # -> 640 x 400 pixel images
 
@@ -53,18 +55,6 @@ class Run:
         return int(self.config.get("run", {}).get("seed", self.config.get("seed", 0)))
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:  # a torn last line of a killed run
-            continue
-    return rows
-
-
 def load_run(path: str | Path) -> Run:
     """Read a run directory (``config.json`` required; missing logs read as empty)."""
     p = Path(path)
@@ -72,8 +62,8 @@ def load_run(path: str | Path) -> Run:
     if not cfg_file.exists():
         raise FileNotFoundError(f"{p} is not a run directory (no config.json)")
     pa_file = p / "pref_accuracy.json"
-    return Run(path=p, config=json.loads(cfg_file.read_text()), eval=_read_jsonl(p / "eval.jsonl"),
-               metrics=_read_jsonl(p / "metrics.jsonl"),
+    return Run(path=p, config=json.loads(cfg_file.read_text()), eval=read_jsonl(p / "eval.jsonl"),
+               metrics=read_jsonl(p / "metrics.jsonl"),
                pref_accuracy=json.loads(pa_file.read_text()) if pa_file.exists() else None)
 
 

@@ -164,15 +164,8 @@ class MetricsLog:
                     self._tb.add_scalar(f"{kind}/{k}", v, row["step"])
 
     def read(self, kind: str) -> list[dict[str, Any]]:
-        """The rows of ``<kind>.jsonl`` so far (none without the file; a torn line is skipped)."""
-        path = self.out / f"{kind}.jsonl"
-        rows = []
-        for line in path.read_text().splitlines() if path.exists() else []:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-        return rows
+        """The rows of ``<kind>.jsonl`` so far (see :func:`read_jsonl`)."""
+        return read_jsonl(self.out / f"{kind}.jsonl")
 
     def truncate_after(self, step: int) -> None:
         """Drop rows logged after ``step`` (a resumed run re-logs them; nothing is duplicated)."""
@@ -192,6 +185,21 @@ class MetricsLog:
         if self._tb is not None:
             self._tb.close()
             self._tb = None
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``.jsonl`` log: none when the file does not exist; a torn line (the last one of a
+    killed run) is skipped."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
 
 
 def _jsonable(x: Any) -> Any:
