@@ -766,7 +766,7 @@ def _update_all(learners: list[Trainer], k_steps: int) -> None:
     wait = not learners[0].r.run.async_updates
     for L in learners:
         L.collect_updates()  # async: the call before (usually done by now); sync: nothing pending
-    datas = []
+    datas, keys = [], []
     for L in learners:
         with L.on_device():
             phase = L._phase_reward()
@@ -775,9 +775,6 @@ def _update_all(learners: list[Trainer], k_steps: int) -> None:
             elif phase == "learned":  # the transitions added since the last update get r_hat(s, a)
                 L.replay.label_new(Partial(L._predict, L.reward_state.params))
             datas.append(L.replay.data(use_true_reward=not L.pref_based))
-    keys = []
-    for L in learners:
-        with L.on_device():
             keys.append(L._split())
     states, metrics = update_on_devices([L.sac_state for L in learners], datas, keys,
                                         [L.device for L in learners], learners[0].r.sac, k_steps)
