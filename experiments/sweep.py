@@ -483,9 +483,9 @@ def addr_given(address: str | None) -> bool:
 
 
 def _last_eval(path: Path) -> dict[str, Any]:
-    from experiments.plot import _read_jsonl
+    from varp_jax.run_io import read_jsonl
 
-    rows = [r for r in _read_jsonl(path) if "eval_return" in r]
+    rows = [r for r in read_jsonl(path) if "eval_return" in r]
     return rows[-1] if rows else {}
 
 
