@@ -88,6 +88,102 @@ class EpisodeRecord:
         return int(len(self.rewards))
 
 
+# The MjData fields that define the simulation state (``mj_step`` computes the rest from them;
+# ``qacc_warmstart`` seeds the constraint solver, so without it the next steps differ in the last bits).
+_MJ_STATE = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied",
+             "userdata", "plugin_state", "eq_active", "qacc_warmstart")
+# Derived fields as the source env left them. After a step they may lag the state (MetaWorld reads
+# positions computed at the start of its last ``mj_step``), which ``mj_forward`` would not reproduce:
+# written back after it, so observations, track point and frames read now are the source's too.
+_MJ_DERIVED = ("xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "geom_xpos", "geom_xmat",
+               "site_xpos", "site_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "subtree_com",
+               "cvel", "cacc", "cfrc_int", "cfrc_ext", "cinert", "cdof", "cdof_dot", "sensordata", "qacc",
+               "qacc_smooth", "actuator_force", "actuator_length", "actuator_velocity", "ten_length",
+               "ten_velocity", "subtree_linvel", "subtree_angmom", "qfrc_actuator", "qfrc_bias",
+               "qfrc_passive", "qfrc_constraint", "energy")
+# MjModel fields that tasks set per episode (MetaWorld places the object and goal with ``body_pos`` and
+# ``site_pos``; some dm_control tasks move or resize target geoms).
+_MJ_MODEL = ("body_pos", "body_quat", "site_pos", "site_quat", "geom_pos", "geom_quat", "geom_size",
+             "geom_rgba", "eq_data", "eq_active0")
+
+
+def mj_snapshot(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, Any]:
+    """The state of ``data`` (plus its derived positions, see ``_MJ_DERIVED``) and the per-episode
+    fields of ``model`` (``_MJ_MODEL``), as numpy copies."""
+    out: dict[str, Any] = {k: np.array(getattr(data, k), copy=True) for k in _MJ_STATE + _MJ_DERIVED
+                           if hasattr(data, k)}
+    out["time"] = float(data.time)
+    out["model"] = {k: np.array(getattr(model, k), copy=True) for k in _MJ_MODEL if hasattr(model, k)}
+    return out
+
+
+def mj_restore(model: mujoco.MjModel, data: mujoco.MjData, snap: dict[str, Any]) -> None:
+    """Write a :func:`mj_snapshot` into ``data`` (of the same model): state, ``mj_forward`` (contacts,
+    constraint rows, everything else derived), then the source's derived fields and warmstart back."""
+    for k, v in snap.get("model", {}).items():
+        getattr(model, k)[...] = v
+    for k in _MJ_STATE:
+        if k in snap:
+            getattr(data, k)[...] = snap[k]
+    data.time = snap["time"]
+    mujoco.mj_forward(model, data)
+    for k in _MJ_DERIVED + ("qacc_warmstart",):
+        if k in snap:
+            getattr(data, k)[...] = snap[k]
+
+
+_PLAIN = (np.ndarray, np.generic, int, float, bool, str, bytes, type(None))
+
+
+def _plain(v: Any) -> bool:
+    if isinstance(v, _PLAIN):
+        return True
+    if isinstance(v, (tuple, list)):
+        return all(_plain(x) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _plain(x) for k, x in v.items())
+    return False
+
+
+def attrs_snapshot(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Every attribute of ``obj`` that is plain data (numpy arrays, numbers, strings, bools, ``None``,
+    tuples/lists/dicts of those), deep-copied, and every numpy RNG's state; models, data, renderers,
+    spaces and other objects are left out."""
+    import copy
+
+    out: dict[str, Any] = {}
+    for k, v in vars(obj).items():
+        if k in skip:
+            continue
+        if isinstance(v, np.random.Generator):
+            out[k] = ("__generator__", copy.deepcopy(v.bit_generator.state))
+        elif isinstance(v, np.random.RandomState):
+            out[k] = ("__randomstate__", v.get_state())
+        elif _plain(v):
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def attrs_restore(obj: Any, snap: dict[str, Any]) -> None:
+    """Set the attributes of an :func:`attrs_snapshot` on ``obj`` (RNGs: new ones in the saved state)."""
+    import copy
+
+    for k, v in snap.items():
+        if isinstance(v, tuple) and len(v) == 2 and v[0] == "__generator__":
+            g = getattr(obj, k, None)
+            if not isinstance(g, np.random.Generator) or g.bit_generator.state["bit_generator"] != \
+                    v[1]["bit_generator"]:
+                g = np.random.Generator(getattr(np.random, v[1]["bit_generator"])())
+            g.bit_generator.state = copy.deepcopy(v[1])
+            setattr(obj, k, g)
+        elif isinstance(v, tuple) and len(v) == 2 and v[0] == "__randomstate__":
+            rs = np.random.RandomState()
+            rs.set_state(v[1])
+            setattr(obj, k, rs)
+        else:
+            setattr(obj, k, copy.deepcopy(v))
+
+
 class Env(abc.ABC):
     """A task: MuJoCo simulation with a true reward, a track point and a camera.
 
@@ -128,6 +224,21 @@ class Env(abc.ABC):
     @property
     @abc.abstractmethod
     def mj_data(self) -> mujoco.MjData: ...
+
+    # --- snapshots (resuming a run mid-episode) ---------------------------------------------
+    def get_state(self) -> Any:
+        """A picklable snapshot of the episode in progress (plain numpy arrays, numbers, dicts):
+        :meth:`set_state` on an env of the same task, even a freshly made one, continues it exactly.
+        Tasks that do not implement it raise ``NotImplementedError`` (a resumed run then resets them)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} ({getattr(self, 'name', '?')}) does not implement get_state/set_state, "
+            f"so its episodes cannot be saved mid-way (a resumed run starts them over)")
+
+    def set_state(self, state: Any) -> np.ndarray:
+        """Restore a snapshot of :meth:`get_state` into this env; returns the current ``[obs_dim]``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} ({getattr(self, 'name', '?')}) does not implement get_state/set_state, "
+            f"so its episodes cannot be restored mid-way (a resumed run starts them over)")
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray | None:
         """A scripted expert's action when the task has one (MetaWorld), else ``None``."""

@@ -15,7 +15,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from varp_jax.envs.base import CameraSpec, Env
+from varp_jax.envs.base import CameraSpec, Env, attrs_restore, attrs_snapshot, mj_restore, mj_snapshot
 
 _DOMAIN_CAMERAS: dict[str, CameraSpec] = {
     "walker": CameraSpec(kind="tracking", body="torso", lookat=(0.0, 0.0, -0.3), distance=6.0, azimuth=90.0,
@@ -59,6 +59,7 @@ class DMCEnv(Env):
         self.obs_dim = int(sum(int(np.prod(v.shape)) for v in self._env.observation_spec().values()))
         limit = self._env._step_limit  # 1000 control steps for the suite's default time limit
         self.max_episode_steps = int(np.ceil(limit / self.action_repeat))
+        self._last_obs: np.ndarray | None = None
 
     @property
     def mj_model(self) -> mujoco.MjModel:
@@ -77,7 +78,8 @@ class DMCEnv(Env):
             # dm_control draws initial states from the task's RandomState: reseed it in place.
             self._env.task._random = np.random.RandomState(int(seed))
         ts = self._env.reset()
-        return self._flat(ts.observation)
+        self._last_obs = self._flat(ts.observation)
+        return self._last_obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
@@ -90,7 +92,28 @@ class DMCEnv(Env):
                 break
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
-        return self._flat(ts.observation), reward, terminated, truncated, {}
+        self._last_obs = self._flat(ts.observation)
+        return self._last_obs, reward, terminated, truncated, {}
+
+    def get_state(self) -> dict[str, Any]:
+        """MuJoCo state and warmstart, dm_control's step counter and reset flag, the task's
+        ``RandomState`` and other plain attributes, and the last observation."""
+        e = self._env
+        return {"physics": mj_snapshot(e.physics.model.ptr, e.physics.data.ptr),
+                "env": {"step_count": e._step_count, "reset_next_step": e._reset_next_step},
+                "task": attrs_snapshot(e.task),
+                "obs": None if getattr(self, "_last_obs", None) is None else self._last_obs.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> np.ndarray:
+        e = self._env
+        mj_restore(e.physics.model.ptr, e.physics.data.ptr, state["physics"])
+        e._step_count = state["env"]["step_count"]
+        e._reset_next_step = state["env"]["reset_next_step"]
+        attrs_restore(e.task, state["task"])
+        obs = state["obs"]
+        self._last_obs = (self._flat(e.task.get_observation(e.physics)) if obs is None
+                          else np.array(obs, np.float32))
+        return self._last_obs.copy()
 
     def track_point(self) -> np.ndarray:
         return np.asarray(self._env.physics.named.data.xpos[self._track_body], np.float64).copy()

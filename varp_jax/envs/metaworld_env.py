@@ -17,7 +17,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from varp_jax.envs.base import CameraSpec, Env
+from varp_jax.envs.base import CameraSpec, Env, attrs_restore, attrs_snapshot, mj_restore, mj_snapshot
 
 # Per-task sketch cameras: free cameras placed so that the arm, the object, the goal and the
 # gripper's workspace stay in view (the stock ``corner`` cameras crop the goal of soccer and the
@@ -83,6 +83,7 @@ class MetaWorldEnv(Env):
         self.act_dim = int(env.action_space.shape[0])
         self._expert = _expert_policy(env_name)
         self._steps = 0
+        self._last_obs: np.ndarray | None = None
 
     @property
     def mj_model(self) -> mujoco.MjModel:
@@ -97,14 +98,33 @@ class MetaWorldEnv(Env):
             self._env.seed(int(seed))
         obs, _ = self._env.reset()
         self._steps = 0
-        return obs.astype(np.float32)
+        self._last_obs = obs.astype(np.float32)
+        return self._last_obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
         obs, reward, terminated, truncated, info = self._env.step(action)
         self._steps += 1
         info = {"success": float(info["success"])}
-        return obs.astype(np.float32), float(reward), bool(terminated), bool(truncated), info
+        self._last_obs = obs.astype(np.float32)
+        return self._last_obs, float(reward), bool(terminated), bool(truncated), info
+
+    def get_state(self) -> dict[str, Any]:
+        """MjData state (with warmstart and the derived positions the last step left), every plain
+        attribute of the MetaWorld env (``curr_path_length``, ``_last_rand_vec``, ``_target_pos``,
+        ``_prev_obs``, ... and its ``np_random`` state), our step counter and last observation."""
+        return {"mjdata": mj_snapshot(self._env.model, self._env.data), "env": attrs_snapshot(self._env),
+                "steps": self._steps,
+                "obs": None if getattr(self, "_last_obs", None) is None else self._last_obs.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> np.ndarray:
+        mj_restore(self._env.model, self._env.data, state["mjdata"])
+        attrs_restore(self._env, state["env"])
+        self._steps = int(state["steps"])
+        obs = state["obs"]
+        self._last_obs = (self._env._get_obs().astype(np.float32) if obs is None
+                          else np.array(obs, np.float32))
+        return self._last_obs.copy()
 
     def track_point(self) -> np.ndarray:
         return np.asarray(self._env.tcp_center, np.float64).copy()

@@ -85,6 +85,21 @@ class _EpisodeRunner:
             obs = self.reset(None)
         return obs, next_obs, r, term, trunc, succ, record
 
+    def snapshot(self, _: Any = None) -> dict[str, Any]:
+        """The env's state (:meth:`Env.get_state`) and this episode's bookkeeping so far."""
+        return {"env": self.env.get_state(), "seed": self._seed, "track": list(self._track),
+                "rewards": list(self._rewards), "succ": list(self._succ), "obs": list(self._obs),
+                "acts": list(self._acts)}
+
+    def restore(self, snap: dict[str, Any]) -> np.ndarray:
+        """Continue the episode of a :meth:`snapshot` (of an env of the same task); returns its obs."""
+        obs = self.env.set_state(snap["env"])
+        self._seed = snap["seed"]
+        self._track, self._rewards = list(snap["track"]), list(snap["rewards"])
+        self._succ = list(snap["succ"])
+        self._obs, self._acts = list(snap["obs"]), list(snap["acts"])
+        return obs
+
     def _finish(self) -> EpisodeRecord:
         succ = np.asarray(self._succ)
         rec = EpisodeRecord(
@@ -121,6 +136,15 @@ def _worker(conn, task: str, env_kwargs: dict[str, Any], render_final: bool, kee
                     r.env.close()
                 conn.send(("ok", None))
                 return
+            if cmd == "some":  # (cmd, local indices, args): a few runners only
+                cmd, which, args = args
+                try:
+                    out = [getattr(runners[i], cmd)(a) for i, a in zip(which, args, strict=True)]
+                except NotImplementedError as e:  # a task without snapshots: the worker lives on
+                    conn.send(("notimpl", str(e)))
+                    continue
+                conn.send(("ok", out))
+                continue
             conn.send(("ok", [getattr(r, cmd)(a) for r, a in zip(runners, args, strict=True)]))
     except (EOFError, KeyboardInterrupt):
         return
@@ -200,6 +224,8 @@ class EnvPool:
                                f"Common causes: {'; '.join(hints)}.") from e
         if status == "error":
             raise RuntimeError(f"env worker {i} of {self.task!r} failed:\n{payload}")
+        if status == "notimpl":
+            raise NotImplementedError(payload)
         return payload
 
     def _call(self, cmd: str, args: list[Any]) -> list[Any]:
@@ -220,6 +246,44 @@ class EnvPool:
     def reset(self) -> np.ndarray:
         """Reset env ``i`` with its seed (:meth:`env_seeds`); returns ``[N, obs_dim]``."""
         return np.stack(self._call("reset", self.env_seeds()))
+
+    def snapshot(self, indices: Sequence[int] | None = None) -> list[dict[str, Any]]:
+        """A picklable snapshot of each env's episode in progress (env ``i`` for ``i`` in ``indices``,
+        default all): its state and what its :class:`EpisodeRecord` has so far. Raises
+        ``NotImplementedError`` for a task without :meth:`~varp_jax.envs.base.Env.get_state`."""
+        idx = set(range(self.num_envs) if indices is None else indices)
+        out = self._call_some("snapshot", {i: None for i in idx})
+        return [out[i] for i in sorted(idx)]
+
+    def restore(self, snaps: Sequence[dict[str, Any]], indices: Sequence[int] | None = None) -> np.ndarray:
+        """Continue the episodes of a :meth:`snapshot` (of a pool of the same task) in envs ``indices``
+        (default all); returns ``[len(snaps), obs_dim]``, the observations to act on next."""
+        idx = list(range(self.num_envs) if indices is None else indices)
+        if len(idx) != len(snaps):
+            raise ValueError(f"got {len(snaps)} snapshots for {len(idx)} envs")
+        out = self._call_some("restore", dict(zip(idx, snaps, strict=True)))
+        return np.stack([out[i] for i in idx])
+
+    def _call_some(self, cmd: str, args: dict[int, Any]) -> dict[int, Any]:
+        """``cmd`` on the runners of envs ``args`` (keys) only; others are not touched."""
+        if self.backend == "sync":
+            return {i: getattr(self._runners[i], cmd)(a) for i, a in args.items()}
+        starts = np.cumsum([0, *self._counts])
+        asked = []
+        for w, c in enumerate(self._conns):
+            mine = [i for i in sorted(args) if starts[w] <= i < starts[w + 1]]
+            if mine:
+                c.send(("some", (cmd, [int(i - starts[w]) for i in mine], [args[i] for i in mine])))
+                asked.append((w, mine))
+        out, missing = {}, None
+        for w, mine in asked:  # every reply is read, so the pipes stay in step even when one raises
+            try:
+                out.update(zip(mine, self._recv(w), strict=True))
+            except NotImplementedError as e:
+                missing = e
+        if missing is not None:
+            raise missing
+        return out
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env with ``actions[N, act_dim]`` (in ``[-1, 1]``)."""

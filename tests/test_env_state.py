@@ -1,0 +1,151 @@
+"""Env snapshots (``get_state``/``set_state``) and pool snapshots: a fresh env or pool restored from a
+pickled snapshot continues the episode exactly as the original does (what ``--resume`` relies on)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from varp_jax.envs.base import CameraSpec, Env
+from varp_jax.envs.pool import EnvPool
+from varp_jax.envs.registry import make_env
+
+
+def _roundtrip(x):
+    return pickle.loads(pickle.dumps(x))
+
+
+def _step_both(a: Env, b: Env, actions: np.ndarray) -> int:
+    """Step ``a`` and ``b`` with ``actions`` until an episode ends; asserts identical results.
+    Returns the number of steps taken."""
+    for t, act in enumerate(actions):
+        oa, ra, ta, tra, ia = a.step(act)
+        ob, rb, tb, trb, ib = b.step(act)
+        np.testing.assert_array_equal(oa, ob)
+        assert ra == rb and ta == tb and tra == trb and ia == ib, t
+        np.testing.assert_array_equal(a.track_point(), b.track_point())
+        if ta or tra:
+            return t + 1
+    return len(actions)
+
+
+@pytest.mark.parametrize("task", ["walker", "drawer-open"])
+def test_env_set_state_continues_the_episode_exactly(task: str) -> None:
+    rng = np.random.default_rng(0)
+    a, b = make_env(task), make_env(task)
+    try:
+        a.reset(seed=3)
+        b.reset(seed=99)  # another episode, well under way: set_state must overwrite all of it
+        for act in rng.uniform(-1, 1, (30, a.act_dim)):
+            a.step(act)
+            b.step(-act)
+        snap = _roundtrip(a.get_state())
+        fresh = make_env(task)
+        try:
+            obs = fresh.set_state(snap)
+            np.testing.assert_array_equal(obs, b.set_state(snap))
+            np.testing.assert_array_equal(fresh.track_point(), a.track_point())
+            actions = rng.uniform(-1, 1, (30, a.act_dim))
+            a_snap = _roundtrip(a.get_state())
+            assert _step_both(a, fresh, actions) == 30
+            b.set_state(a_snap)
+            # a frame rendered now shows the same scene
+            if task == "walker":
+                spec = CameraSpec(kind="free", distance=4.0)
+                np.testing.assert_array_equal(a.render(spec, 32, 32), fresh.render(spec, 32, 32))
+        finally:
+            fresh.close()
+        # up to the time limit: the step counters are carried, both truncate at the same step
+        a.set_state(a_snap)  # step 30
+        far = rng.uniform(-1, 1, (a.max_episode_steps - 30 - 5, a.act_dim))
+        for act in far:
+            a.step(act)
+        snap = _roundtrip(a.get_state())
+        b.set_state(snap)
+        n = _step_both(a, b, rng.uniform(-1, 1, (20, a.act_dim)))
+        assert n == 5
+        # and the next episode (drawn from the env's own RNG, carried in the snapshot) is the same too
+        np.testing.assert_array_equal(a.reset(None), b.reset(None))
+        assert _step_both(a, b, rng.uniform(-1, 1, (5, a.act_dim))) == 5
+    finally:
+        a.close()
+        b.close()
+
+
+class _NoState(Env):
+    name, obs_dim, act_dim, max_episode_steps, has_success = "nostate", 1, 1, 10, False
+    default_camera = CameraSpec()
+
+    def reset(self, seed=None):
+        return np.zeros(1, np.float32)
+
+    def step(self, action):
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+    def track_point(self):
+        return np.zeros(3)
+
+    mj_model = mj_data = None  # type: ignore[assignment]
+
+
+def test_env_without_snapshots_raises_not_implemented() -> None:
+    e = _NoState()
+    with pytest.raises(NotImplementedError, match="get_state"):
+        e.get_state()
+    with pytest.raises(NotImplementedError, match="set_state"):
+        e.set_state({})
+
+
+def _same_result(x, y) -> None:
+    for f in ("obs", "next_obs", "reward", "terminated", "truncated", "success"):
+        np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
+    assert [i for i, _ in x.episodes] == [i for i, _ in y.episodes]
+    for (_, a), (_, b) in zip(x.episodes, y.episodes, strict=True):
+        np.testing.assert_array_equal(a.track, b.track)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.extras["obs"], b.extras["obs"])
+        np.testing.assert_array_equal(a.extras["actions"], b.extras["actions"])
+        assert (a.success, a.final_success, a.seed) == (b.success, b.final_success, b.seed)
+
+
+@pytest.mark.parametrize("backend", ["process", "sync"])
+def test_pool_restore_continues_every_episode(backend: str) -> None:
+    """A new pool restored from a pickled pool snapshot steps exactly as the original, through the
+    end of the episodes under way (whose records span both sides of the snapshot)."""
+    rng = np.random.default_rng(1)
+    n, before, after = 3, 480, 40  # drawer-open episodes are 500 steps: they end after the snapshot
+    with EnvPool("drawer-open", n, seed=7, backend=backend, num_workers=2) as a:
+        a.reset()
+        for _ in range(before):
+            a.step(rng.uniform(-1, 1, (n, a.act_dim)))
+        snap = _roundtrip(a.snapshot())
+        assert len(snap) == n and len(snap[0]["rewards"]) == before
+        with EnvPool("drawer-open", n, seed=123, backend=backend, num_workers=2) as b:
+            b.reset()
+            np.testing.assert_array_equal(b.restore(snap), np.stack([s["env"]["obs"] for s in snap]))
+            ends = 0
+            for _ in range(after):
+                act = rng.uniform(-1, 1, (n, a.act_dim))
+                ra, rb = a.step(act), b.step(act)
+                _same_result(ra, rb)
+                for i, rec in ra.episodes:
+                    assert rec.length == 500 and rec.seed == 7 + i and len(rec.track) == 501
+                    ends += 1
+            assert ends == n
+            # a few envs only: the others are left as they are
+            part = a.snapshot([2])
+            b.restore(part, [2])
+            np.testing.assert_array_equal(b.snapshot([2])[0]["env"]["obs"], part[0]["env"]["obs"])
+
+
+def test_pool_snapshot_of_a_task_without_it_raises_and_the_pool_lives_on() -> None:
+    from varp_jax.envs.registry import register
+
+    register("nostate-test", "tests.test_env_state:_NoState", overwrite=True)
+    with EnvPool("nostate-test", 2, seed=0, backend="process") as pool:
+        pool.reset()
+        with pytest.raises(NotImplementedError, match="get_state"):
+            pool.snapshot()
+        assert pool.step(np.zeros((2, 1))).obs.shape == (2, 1)
