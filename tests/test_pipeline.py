@@ -428,6 +428,75 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice
 
 
+def _assert_same(a: Any, b: Any, where: str = "") -> None:
+    """Recursive exact equality of nested dicts/lists/arrays (a checkpoint's host state)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), where
+        for k in a:
+            _assert_same(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif hasattr(a, "__dict__") and not isinstance(a, type):
+        _assert_same(vars(a), vars(b), where)
+    else:
+        assert a == b or (a != a and b != b), where  # NaN == NaN here
+
+
+def test_resume_mid_episode_continues_the_episodes_exactly(run_method, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Interrupted at step 1500 (750 steps into both envs' first episodes) and resumed, a run ends
+    exactly as the uninterrupted run: the same replay buffer, stored episodes (the two that were in
+    progress at the checkpoint complete with their full 1000 steps), preferences and final env states."""
+    import pickle
+
+    from varp_jax import train
+    from varp_jax.run_io import RunInterrupted
+
+    out_a, _ = run_method("pebble")
+    out = tmp_path / "run"
+    real_stop = train._stop_if_asked
+
+    def stop_at_1500(learners: list, stop: Any) -> None:
+        if learners[0].step >= 1500 and stop.signame is None:
+            stop.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
+        real_stop(learners, stop)
+
+    monkeypatch.setattr(train, "_stop_if_asked", stop_at_1500)
+    with pytest.raises(RunInterrupted):
+        run_cli.main(small_cfg(out))
+    monkeypatch.setattr(train, "_stop_if_asked", real_stop)
+    ckpt = out / "checkpoints" / "step_000001500" / "host.pkl"
+    with open(ckpt, "rb") as f:
+        mid = pickle.load(f)
+    assert len(mid["envs"]) == 2 and [len(e["rewards"]) for e in mid["envs"]] == [750, 750]
+    assert len(mid["store"]["episodes"]) == 0
+    capsys.readouterr()
+    summary = run_cli.main(small_cfg(out, resume=True))
+    assert "restored the 2 episodes in progress at step 1,500" in capsys.readouterr().out
+    assert summary["steps"] == STEPS
+
+    def final(o: Path) -> dict[str, Any]:
+        with open(o / "checkpoints" / f"step_{STEPS:09d}" / "host.pkl", "rb") as f:
+            return pickle.load(f)
+
+    a, b = final(out_a), final(out)
+    eps = b["store"]["episodes"]
+    assert len(eps) == 2 and all(len(e["true_rewards"]) == 1000 for e in eps)
+    # the track spans both sides of the checkpoint: its first 751 points are those saved at step 1500
+    for e, m in zip(eps, mid["envs"], strict=True):
+        np.testing.assert_array_equal(e["extras"]["track"][:751], np.asarray(m["track"]))
+        assert len(e["extras"]["track"]) == 1001
+    for k in ("replay", "store", "envs", "prefs", "schedule", "rng", "episodes", "step", "pending"):
+        _assert_same(a[k], b[k], k)
+    keys = lambda o: [r["key"] for r in read_jsonl(o / "labels.jsonl")]
+    assert keys(out_a) == keys(out) and len(keys(out)) > 0
+
+
 def test_reward_epochs_flag_overrides_the_preset(tmp_path: Path) -> None:
     from varp_jax.train import resolve
 

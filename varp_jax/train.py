@@ -208,6 +208,12 @@ class Trainer:
             self.reward_state = rm.init(k2, d, a, r.reward)
         self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
         self._init_host_side(labeller)
+        # the training envs this run owns in ``pool`` (set by run_learners), the snapshots of their
+        # episodes in progress that a checkpoint held, and the pool steps collected since the last SAC call
+        self.env_ids: range | None = None
+        self._env_snaps: list[dict[str, Any]] | None = None
+        self._env_snap_error: str | None = None
+        self.pending = 0
         if r.host_actor:  # the host actor's own key stream (its sampling noise), on the CPU
             self.act_key = jax.device_put(jax.random.fold_in(jax.random.PRNGKey(r.run.seed), 1), _host())
             self._refresh_host_actor()
@@ -260,12 +266,27 @@ class Trainer:
     def host_state(self) -> dict[str, Any]:
         """Everything on the host a checkpoint holds. The big arrays are VIEWS of the live buffers
         (no transient copy of up to 2 GB at checkpoint time): pickle it before the run goes on."""
-        return {**self._host_side_state(), "replay": self.replay.state_dict(copy=False)}
+        return {**self._host_side_state(), "replay": self.replay.state_dict(copy=False),
+                "envs": self._env_snapshot(), "pending": self.pending}
+
+    def _env_snapshot(self) -> list[dict[str, Any]] | None:
+        """The episodes in progress in this run's training envs (``None`` for a task without
+        ``Env.get_state``: a resume from this checkpoint resets them)."""
+        if self.env_ids is None or self._env_snap_error is not None:
+            return None
+        try:
+            return self.pool.snapshot(list(self.env_ids))
+        except NotImplementedError as e:
+            self._env_snap_error = str(e)
+            print(f"checkpoints hold no environment states: {e}")
+            return None
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
         self.replay.load_state_dict(host["replay"])
         self._load_host_side(host)
+        self._env_snaps = host.get("envs")  # absent in checkpoints written before they were saved
+        self.pending = int(host.get("pending", 0))
         if self.r.host_actor:
             if host.get("act_key") is not None:  # absent when the run was written without the host actor
                 self.act_key = jax.device_put(np.asarray(host["act_key"]), _host())
@@ -502,6 +523,7 @@ class Trainer:
         if not self.r.run.resume:
             return
         resumed = self.ckpt.latest() is not None
+        self.resumed = resumed
         if resumed:
             self.load(*self.ckpt.restore(self._restore_like))
             print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
@@ -796,7 +818,9 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
     if len({L.step for L in learners}) != 1:
         raise RuntimeError(f"seeds resumed at different steps {[L.step for L in learners]}; resume them "
                            f"one by one")
-    obs = pool.reset().reshape(S, n, -1)
+    for s, L in enumerate(learners):
+        L.env_ids = range(s * n, (s + 1) * n)
+    obs = _start_episodes(learners, pool).reshape(S, n, -1)
     k_steps = max(1, int(r.run.update_every * n * r.utd))
     t0, s0 = time.time(), learners[0].step
     bar = _progress(r.steps, s0, r.run.progress)
@@ -809,6 +833,32 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
         bar.close()
     wall = time.time() - t0
     return [{"steps": L.step, "wall_s": wall, **L._row(L.sac_info, 0.0)} for L in learners]
+
+
+def _start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
+    """The observations ``[S * N, d]`` to act on first: a resumed run continues the episodes that were
+    in progress at its checkpoint (:meth:`EnvPool.restore`); a new run, or a checkpoint without
+    environment states (older, or a task without ``Env.get_state``/``set_state``), resets the envs."""
+    resumed = [getattr(L, "resumed", False) for L in learners]
+    snaps = [L._env_snaps for L in learners]
+    for L in learners:
+        L._env_snaps = None
+    if not any(resumed):
+        return pool.reset()
+    step = learners[0].step
+    if all(s is not None and len(s) == len(L.env_ids) for s, L in zip(snaps, learners, strict=True)):
+        try:
+            obs = pool.restore([x for sn in snaps for x in sn])
+        except NotImplementedError as e:
+            why = str(e)
+        else:
+            print(f"restored the {pool.num_envs} episodes in progress at step {step:,} (their records and "
+                  f"environment states)")
+            return obs
+    else:
+        why = "the checkpoint holds no environment states"
+    print(f"the episodes in progress at step {step:,} were reset: {why}")
+    return pool.reset()
 
 
 def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:
@@ -830,7 +880,7 @@ def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int,
     r = learners[0].r
     S, n = len(learners), r.num_envs
     lead = learners[0]
-    pending = 0
+    pending = lead.pending  # restored by a resume: updates fall on the same steps as without it
     while lead.step < r.steps:
         tc = time.perf_counter()
         act = _act_all(learners, obs)
@@ -858,6 +908,7 @@ def _loop(learners: list[Trainer], pool: EnvPool, obs: np.ndarray, k_steps: int,
             pending = 0
         bar.update(n)
         for L in learners:
+            L.pending = pending  # a checkpoint holds it
             if L is not lead:
                 L.timers = lead.timers
             with L.on_device():
