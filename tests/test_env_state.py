@@ -149,3 +149,31 @@ def test_pool_snapshot_of_a_task_without_it_raises_and_the_pool_lives_on() -> No
         with pytest.raises(NotImplementedError, match="get_state"):
             pool.snapshot()
         assert pool.step(np.zeros((2, 1))).obs.shape == (2, 1)
+
+
+def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFixture[str]) -> None:
+    """An old checkpoint (no env states) or a task without set_state: the envs are reset, and it says so."""
+    from types import SimpleNamespace
+
+    from varp_jax.envs.registry import register
+    from varp_jax.train import _start_episodes
+
+    register("nostate-test", "tests.test_env_state:_NoState", overwrite=True)
+    with EnvPool("walker", 2, seed=5, backend="sync") as pool:
+        fresh = pool.reset()
+        for _ in range(3):
+            pool.step(np.zeros((2, pool.act_dim)))
+        snaps = pool.snapshot()
+        L = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2), step=6)
+        np.testing.assert_array_equal(_start_episodes([L], pool), fresh)
+        assert "episodes in progress at step 6 were reset: the checkpoint holds no environment states" \
+            in capsys.readouterr().out
+        L._env_snaps = snaps
+        np.testing.assert_array_equal(_start_episodes([L], pool), np.stack([s["env"]["obs"] for s in snaps]))
+        assert "restored the 2 episodes in progress at step 6" in capsys.readouterr().out
+        assert L._env_snaps is None  # used once
+    with EnvPool("nostate-test", 2, seed=0, backend="sync") as pool:
+        pool.reset()
+        L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4)
+        _start_episodes([L], pool)
+        assert "were reset: _NoState (nostate) does not implement" in capsys.readouterr().out
