@@ -272,8 +272,8 @@ class Trainer:
     def _env_snapshot(self) -> list[dict[str, Any]] | None:
         """The episodes in progress in this run's training envs (``None`` for a task without
         ``Env.get_state``: a resume from this checkpoint resets them)."""
-        if self.env_ids is None or self._env_snap_error is not None:
-            return None
+        if self.env_ids is None or self._env_snap_error is not None or self.pool.closed:
+            return None  # (closed: the run has ended, after its last checkpoint)
         try:
             return self.pool.snapshot(list(self.env_ids))
         except NotImplementedError as e:

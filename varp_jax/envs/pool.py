@@ -237,6 +237,10 @@ class EnvPool:
             k += n
         return [x for i in range(len(self._conns)) for x in self._recv(i)]
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def env_seeds(self) -> list[int]:
         """The reset seed of each env: ``seed + i``, or ``seed[i]`` when a list was given."""
         if isinstance(self.seed, int):
