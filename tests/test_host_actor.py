@@ -204,3 +204,51 @@ def test_async_eval_in_flight_when_the_run_died_is_run_again_on_resume(tmp_path:
 def test_async_eval_needs_the_host_actor(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--async-eval .* --host-actor"):
         resolve(small_cfg(tmp_path, "sac", async_eval=True, host_actor=False))
+
+
+def test_several_seeds_async_resumed_mid_episode_equal_the_run_without_interruption(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--seeds 2`` with the host actor and async updates, interrupted at step 1500 (mid-episode) and
+    resumed: each seed's final checkpoint equals the uninterrupted run's (both checkpoint at 1500: with
+    async updates a checkpoint waits for the call in flight, which brings the host actor up to date)."""
+    import pickle
+
+    from tests.test_pipeline import _assert_same
+    from varp_jax.run_io import RunInterrupted
+    from varp_jax.train import MultiSeedTrainer
+
+    def cfgs(name: str, **kw: Any) -> list:
+        return [resolve(small_cfg(tmp_path / name / f"s{s}", "sac", seed=s, host_actor=True,
+                                  async_updates=True, update_every=5, eval_every=100_000,
+                                  checkpoint_every=500, **kw))
+                for s in (3, 4)]
+
+    MultiSeedTrainer(cfgs("whole")).run()
+    real_stop = train_mod._stop_if_asked
+
+    def stop_at_1500(learners: list, stop: Any) -> None:
+        if learners[0].step >= 1500 and stop.signame is None:
+            stop.signame = "SIGTERM"
+        real_stop(learners, stop)
+
+    monkeypatch.setattr(train_mod, "_stop_if_asked", stop_at_1500)
+    with pytest.raises(RunInterrupted):
+        MultiSeedTrainer(cfgs("cut")).run()
+    monkeypatch.undo()
+
+    def host(name: str, s: int, step: int) -> dict[str, Any]:
+        with open(tmp_path / name / f"s{s}" / "checkpoints" / f"step_{step:09d}" / "host.pkl", "rb") as f:
+            return pickle.load(f)
+
+    mids = {s: host("cut", s, 1500) for s in (3, 4)}  # (the checkpointer keeps the last two only)
+    MultiSeedTrainer(cfgs("cut", resume=True)).run()
+
+    for s in (3, 4):
+        mid = mids[s]
+        assert [len(e["rewards"]) for e in mid["envs"]] == [750, 750]
+        assert [e["seed"] for e in mid["envs"]] == [s * 10_000, s * 10_000 + 1]  # this seed's envs
+        a, b = host("whole", s, STEPS), host("cut", s, STEPS)
+        for k in ("replay", "recent", "envs", "rng", "act_key", "episodes", "pending"):
+            _assert_same(a[k], b[k], f"seed {s}: {k}")
+        last = [read_jsonl(tmp_path / name / f"s{s}" / "metrics.jsonl")[-1] for name in ("whole", "cut")]
+        assert last[0]["sac_critic_loss"] == last[1]["sac_critic_loss"]
