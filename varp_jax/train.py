@@ -214,6 +214,7 @@ class Trainer:
         self._env_snaps: list[dict[str, Any]] | None = None
         self._env_snap_error: str | None = None
         self.pending = 0
+        self.resumed = False  # set by maybe_resume: whether a checkpoint was loaded
         if r.host_actor:  # the host actor's own key stream (its sampling noise), on the CPU
             self.act_key = jax.device_put(jax.random.fold_in(jax.random.PRNGKey(r.run.seed), 1), _host())
             self._refresh_host_actor()
@@ -522,8 +523,7 @@ class Trainer:
     def maybe_resume(self) -> None:
         if not self.r.run.resume:
             return
-        resumed = self.ckpt.latest() is not None
-        self.resumed = resumed
+        resumed = self.resumed = self.ckpt.latest() is not None
         if resumed:
             self.load(*self.ckpt.restore(self._restore_like))
             print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
@@ -839,7 +839,7 @@ def _start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
     """The observations ``[S * N, d]`` to act on first: a resumed run continues the episodes that were
     in progress at its checkpoint (:meth:`EnvPool.restore`); a new run, or a checkpoint without
     environment states (older, or a task without ``Env.get_state``/``set_state``), resets the envs."""
-    resumed = [getattr(L, "resumed", False) for L in learners]
+    resumed = [L.resumed for L in learners]
     snaps = [L._env_snaps for L in learners]
     for L in learners:
         L._env_snaps = None
