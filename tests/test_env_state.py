@@ -164,16 +164,22 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
         for _ in range(3):
             pool.step(np.zeros((2, pool.act_dim)))
         snaps = pool.snapshot()
-        L = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2), step=6)
+        rows: list[tuple[str, dict]] = []
+        log = SimpleNamespace(write=lambda name, row: rows.append((name, row)))
+        L = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2), step=6, log=log)
         np.testing.assert_array_equal(_start_episodes([L], pool), fresh)
         assert "episodes in progress at step 6 were reset: the checkpoint holds no environment states" \
             in capsys.readouterr().out
+        assert rows.pop() == ("events", {"step": 6, "event": "episodes_reset",
+                                         "reason": "the checkpoint holds no environment states"})
         L._env_snaps = snaps
         np.testing.assert_array_equal(_start_episodes([L], pool), np.stack([s["env"]["obs"] for s in snaps]))
         assert "restored the 2 episodes in progress at step 6" in capsys.readouterr().out
+        assert rows.pop() == ("events", {"step": 6, "event": "episodes_restored", "num_envs": 2})
         assert L._env_snaps is None  # used once
     with EnvPool("nostate-test", 2, seed=0, backend="sync") as pool:
         pool.reset()
-        L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4)
+        L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4, log=log)
         _start_episodes([L], pool)
         assert "were reset: _NoState (nostate) does not implement" in capsys.readouterr().out
+        assert rows[-1][1]["event"] == "episodes_reset" and "does not implement" in rows[-1][1]["reason"]

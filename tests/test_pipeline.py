@@ -423,7 +423,8 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert (event["step"], event["event"], event["signal"]) == (step, "interrupted", signal.Signals(sig).name)
     summary = run_cli.main(small_cfg(out, "pebble", resume=True, checkpoint_every=100_000))
     assert summary["steps"] == STEPS
-    assert [e["event"] for e in read_jsonl(out / "events.jsonl")] == ["interrupted", "resumed"]
+    events = [e["event"] for e in read_jsonl(out / "events.jsonl")]
+    assert events == ["interrupted", "resumed", "episodes_restored"]
     steps = [r["step"] for r in read_jsonl(metrics)]
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice
 
@@ -479,6 +480,8 @@ def test_resume_mid_episode_continues_the_episodes_exactly(run_method, tmp_path:
     summary = run_cli.main(small_cfg(out, resume=True))
     assert "restored the 2 episodes in progress at step 1,500" in capsys.readouterr().out
     assert summary["steps"] == STEPS
+    last = read_jsonl(out / "events.jsonl")[-1]
+    assert (last["step"], last["event"], last["num_envs"]) == (1500, "episodes_restored", 2)
 
     def final(o: Path) -> dict[str, Any]:
         with open(o / "checkpoints" / f"step_{STEPS:09d}" / "host.pkl", "rb") as f:

@@ -854,10 +854,15 @@ def _start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
         else:
             print(f"restored the {pool.num_envs} episodes in progress at step {step:,} (their records and "
                   f"environment states)")
+            for L in learners:
+                L.log.write("events", {"step": step, "event": "episodes_restored",
+                                       "num_envs": len(L.env_ids)})
             return obs
     else:
         why = "the checkpoint holds no environment states"
     print(f"the episodes in progress at step {step:,} were reset: {why}")
+    for L in learners:
+        L.log.write("events", {"step": step, "event": "episodes_reset", "reason": why})
     return pool.reset()
 
 
