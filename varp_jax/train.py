@@ -244,6 +244,7 @@ class Trainer:
         self.last_reward_info: dict[str, float] = {}
         self._eval_pool: EnvPool | None = None
         self._eval_obs: np.ndarray | None = None
+        self._eval_resets = 0
         self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
         self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
@@ -470,15 +471,22 @@ class Trainer:
     def _eval_episodes(self, policy: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
         """``eval_episodes`` episodes of ``policy`` in the evaluation pool (only this touches it)."""
         n, pool = self.r.run.eval_episodes, self._eval_pool
-        obs = pool.reset() if self._eval_obs is None else self._eval_obs
+        if self._eval_obs is None:  # new seeds at each reset, so evaluations do not repeat initial states
+            obs = pool.reset([s + 7919 * self._eval_resets for s in pool.env_seeds()])
+            self._eval_resets += 1
+        else:
+            obs = self._eval_obs
         done: dict[int, Any] = {}
-        while len(done) < n:  # pools auto-reset, so the next evaluation starts on fresh episodes
+        while len(done) < n:
             act = policy(obs)
             res = pool.step(act)
             for i, rec in res.episodes:
                 done.setdefault(i, rec)
             obs = res.obs
-        self._eval_obs = obs
+        # pools auto-reset: if every episode ended on this last step, the next evaluation starts on the
+        # fresh ones; an env that ended earlier (a task with terminations) is already into its next
+        # episode, so the next evaluation resets the pool rather than count a partial episode
+        self._eval_obs = obs if len(res.episodes) == n else None
         recs = list(done.values())
         out = {"eval_return": float(np.mean([e.true_return for e in recs]))}
         if recs[0].success is not None:

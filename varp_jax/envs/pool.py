@@ -247,9 +247,11 @@ class EnvPool:
             return [self.seed + i for i in range(self.num_envs)]
         return [int(x) for x in self.seed]
 
-    def reset(self) -> np.ndarray:
-        """Reset env ``i`` with its seed (:meth:`env_seeds`); returns ``[N, obs_dim]``."""
-        return np.stack(self._call("reset", self.env_seeds()))
+    def reset(self, seeds: Sequence[int] | None = None) -> np.ndarray:
+        """Reset env ``i`` with its seed (:meth:`env_seeds`, or ``seeds[i]``); returns ``[N, obs_dim]``."""
+        if seeds is not None and len(seeds) != self.num_envs:
+            raise ValueError(f"got {len(seeds)} seeds for {self.num_envs} envs")
+        return np.stack(self._call("reset", self.env_seeds() if seeds is None else [int(x) for x in seeds]))
 
     def snapshot(self, indices: Sequence[int] | None = None) -> list[dict[str, Any]]:
         """A picklable snapshot of each env's episode in progress (env ``i`` for ``i`` in ``indices``,
