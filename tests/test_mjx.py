@@ -149,7 +149,8 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     out = tmp_path / "run"
     compiled = mjx_loop._run_chunks._cache_size()
     run_cli.main(_cfg(out, steps=4000))
-    assert "backend: MJX" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "backend: MJX" in printed and "first MJX device call done in" in printed
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 4000 and rows[-1]["episodes"] == 4
     assert (out / "checkpoints" / "LATEST").exists()
@@ -166,6 +167,9 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     assert evals[-1]["step"] == 8000 and np.isfinite(evals[-1]["eval_return"])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 8000
+    firsts = [e for e in map(json.loads, (out / "events.jsonl").read_text().splitlines())
+              if e["event"] == "first_device_call"]
+    assert [e["step"] > 0 and e["seconds"] > 0 for e in firsts] == [True, True]  # each process's first call
     # the entropy and learned-reward phases, and the resumed run, use one compiled loop
     assert mjx_loop._run_chunks._cache_size() - compiled <= 1
 

@@ -326,6 +326,7 @@ class MJXTrainer(Trainer):
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
         self.m_eps = min(r.num_envs, 64)
         self._device = jax.devices()[0]
+        self._device_calls = 0  # run_chunks calls of this process (the first one compiles)
         self.carry = init_carry(
             self.task,
             k3,
@@ -449,6 +450,10 @@ class MJXTrainer(Trainer):
             if self.step < r.seed_steps + r.unsup_steps:
                 gap = min(gap, r.seed_steps + r.unsup_steps - self.step)
             n = max(1, min(left_ep, -(-gap // per_chunk), -(-(r.steps - self.step) // per_chunk)))
+            first = self._device_calls == 0
+            if first:
+                print(f"first MJX device call at step {self.step:,}: compiling the loop unless the "
+                      f"compilation cache has it ({B} envs, {n} chunks of {K} steps)", flush=True)
             tc = time.perf_counter()
             # every leaf committed to the device: a carry mixing committed leaves (restored, or set by
             # the host between calls) with uncommitted ones is a new signature to jit and recompiles
@@ -466,6 +471,13 @@ class MJXTrainer(Trainer):
             )
             m = jax.device_get(m)
             self._timed("device_loop", tc)
+            self._device_calls += 1
+            if first:
+                sec = time.perf_counter() - tc
+                print(f"first MJX device call done in {sec:.1f} s (compilation and {n * per_chunk:,} env "
+                      f"steps)", flush=True)
+                self.log.write("events", {"step": self.step + n * per_chunk, "event": "first_device_call",
+                                          "seconds": round(sec, 2)})
             prev = self.step
             self.step += n * per_chunk
             if (self.step // B) % T == 0:
