@@ -494,8 +494,12 @@ def test_resume_mid_episode_continues_the_episodes_exactly(run_method, tmp_path:
     for e, m in zip(eps, mid["envs"], strict=True):
         np.testing.assert_array_equal(e["extras"]["track"][:751], np.asarray(m["track"]))
         assert len(e["extras"]["track"]) == 1001
-    for k in ("replay", "store", "envs", "prefs", "schedule", "rng", "episodes", "step", "pending"):
+    for k in ("replay", "store", "envs", "prefs", "schedule", "rng", "episodes", "step", "pending", "eval"):
         _assert_same(a[k], b[k], k)
+    # the evaluation pool continues too: the evaluations at 2000 and 3000 are those without the interruption
+    evals = lambda o: [(r["step"], r["eval_return"]) for r in read_jsonl(o / "eval.jsonl")]
+    assert evals(out) == evals(out_a) and [s for s, _ in evals(out)] == [1000, 2000, 3000]
+    assert b["eval"]["envs"] is not None and b["eval"]["resets"] == 1
     keys = lambda o: [r["key"] for r in read_jsonl(o / "labels.jsonl")]
     assert keys(out_a) == keys(out) and len(keys(out)) > 0
 

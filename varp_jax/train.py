@@ -244,7 +244,8 @@ class Trainer:
         self.last_reward_info: dict[str, float] = {}
         self._eval_pool: EnvPool | None = None
         self._eval_obs: np.ndarray | None = None
-        self._eval_resets = 0
+        self._eval_resets = 0  # resets of the evaluation pool so far (each with new seeds)
+        self._eval_snaps: list[dict[str, Any]] | None = None  # a checkpoint's evaluation envs, to restore
         self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
         self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
@@ -269,7 +270,20 @@ class Trainer:
         """Everything on the host a checkpoint holds. The big arrays are VIEWS of the live buffers
         (no transient copy of up to 2 GB at checkpoint time): pickle it before the run goes on."""
         return {**self._host_side_state(), "replay": self.replay.state_dict(copy=False),
-                "envs": self._env_snapshot(), "pending": self.pending}
+                "envs": self._env_snapshot(), "pending": self.pending, "eval": self._eval_snapshot()}
+
+    def _eval_snapshot(self) -> dict[str, Any]:
+        """Where the evaluation pool stands between two evaluations (a checkpoint waits for the one in
+        flight): a resume continues from there, so its evaluations are those of the uninterrupted run.
+        ``envs`` is ``None`` before the first evaluation, when the next one resets the pool anyway, or
+        for a task without ``Env.get_state``."""
+        envs, pool = None, self._eval_pool
+        if pool is not None and not pool.closed and self._eval_obs is not None and not self._env_snap_error:
+            try:
+                envs = pool.snapshot()
+            except NotImplementedError:
+                envs = None
+        return {"resets": self._eval_resets, "envs": envs}
 
     def _env_snapshot(self) -> list[dict[str, Any]] | None:
         """The episodes in progress in this run's training envs (``None`` for a task without
@@ -288,6 +302,8 @@ class Trainer:
         self.replay.load_state_dict(host["replay"])
         self._load_host_side(host)
         self._env_snaps = host.get("envs")  # absent in checkpoints written before they were saved
+        ev = host.get("eval") or {}
+        self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
         self.pending = int(host.get("pending", 0))
         if self.r.host_actor:
             if host.get("act_key") is not None:  # absent when the run was written without the host actor
@@ -458,6 +474,9 @@ class Trainer:
             n = self.r.run.eval_episodes
             self._eval_pool = EnvPool(self.r.task, n, seed=self.r.run.seed * 10_000 + 5_000, keep_obs=False,
                                       num_workers=min(n, 4))
+            if self._eval_snaps is not None:  # resumed: the evaluation episodes as the checkpoint left them
+                self._eval_obs = self._eval_pool.restore(self._eval_snaps)
+                self._eval_snaps = None
 
     def _eval_policy(self) -> Callable[[np.ndarray], np.ndarray]:
         """The deterministic policy as it is now: the host actor's parameters of this step (a
