@@ -4,6 +4,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from varp_jax.envs.base import CameraSpec, Env
 from varp_jax.envs.pool import EnvPool
@@ -74,9 +75,5 @@ def test_pool_reset_with_other_seeds() -> None:
         for _ in range(3):
             lengths += [i for i, _ in pool.step(np.ones((2, 1))).episodes]
         assert lengths == [0, 1]  # both length 3 (seed 1), ending together on the third step
-        try:
+        with pytest.raises(ValueError, match="got 1 seeds for 2 envs"):
             pool.reset([1])
-        except ValueError as e:
-            assert "got 1 seeds for 2 envs" in str(e)
-        else:
-            raise AssertionError("a wrong number of seeds was accepted")

@@ -282,7 +282,7 @@ class Trainer:
             try:
                 envs = pool.snapshot()
             except NotImplementedError:
-                envs = None
+                pass  # a task without Env.get_state: the resumed run's next evaluation resets the pool
         return {"resets": self._eval_resets, "envs": envs}
 
     def _env_snapshot(self) -> list[dict[str, Any]] | None:
@@ -356,8 +356,11 @@ class Trainer:
         self.sac_info = info
         self._refresh_host_actor()
 
-    def _timed(self, name: str, t0: float) -> None:
-        self.timers[name] = self.timers.get(name, 0.0) + time.perf_counter() - t0
+    def _timed(self, name: str, t0: float) -> float:
+        """Add the seconds since ``t0`` to timer ``name``; returns them."""
+        sec = time.perf_counter() - t0
+        self.timers[name] = self.timers.get(name, 0.0) + sec
+        return sec
 
     def _split(self) -> jax.Array:
         self.key, k = jax.random.split(self.key)

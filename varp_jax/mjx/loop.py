@@ -326,7 +326,6 @@ class MJXTrainer(Trainer):
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
         self.m_eps = min(r.num_envs, 64)
         self._device = jax.devices()[0]
-        self._device_calls = 0  # run_chunks calls of this process (the first one compiles)
         self.carry = init_carry(
             self.task,
             k3,
@@ -441,6 +440,7 @@ class MJXTrainer(Trainer):
         B, K, T = r.num_envs, self.k_steps, self.task.max_episode_steps
         per_chunk = B * K
         info: dict[str, float] = {}
+        first = True  # this process's first run_chunks call: it compiles, unless the cache has it
         while self.step < r.steps:
             t_ep = (self.step // B) % T  # control step inside the current episode
             left_ep = (T - t_ep) // K
@@ -450,7 +450,6 @@ class MJXTrainer(Trainer):
             if self.step < r.seed_steps + r.unsup_steps:
                 gap = min(gap, r.seed_steps + r.unsup_steps - self.step)
             n = max(1, min(left_ep, -(-gap // per_chunk), -(-(r.steps - self.step) // per_chunk)))
-            first = self._device_calls == 0
             if first:
                 print(f"first MJX device call at step {self.step:,}: compiling the loop unless the "
                       f"compilation cache has it ({B} envs, {n} chunks of {K} steps)", flush=True)
@@ -470,16 +469,15 @@ class MJXTrainer(Trainer):
                 predict=self._predict_static if self.pref_based else None,
             )
             m = jax.device_get(m)
-            self._timed("device_loop", tc)
-            self._device_calls += 1
-            if first:
-                sec = time.perf_counter() - tc
-                print(f"first MJX device call done in {sec:.1f} s (compilation and {n * per_chunk:,} env "
-                      f"steps)", flush=True)
-                self.log.write("events", {"step": self.step + n * per_chunk, "event": "first_device_call",
-                                          "seconds": round(sec, 2)})
+            sec = self._timed("device_loop", tc)
             prev = self.step
             self.step += n * per_chunk
+            if first:
+                first = False
+                print(f"first MJX device call done in {sec:.1f} s (compilation and {n * per_chunk:,} env "
+                      f"steps)", flush=True)
+                self.log.write("events", {"step": self.step, "event": "first_device_call",
+                                          "seconds": round(sec, 2)})
             if (self.step // B) % T == 0:
                 tc = time.perf_counter()
                 self._pull_episodes()
