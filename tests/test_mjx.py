@@ -143,14 +143,30 @@ def _cfg(out: Path, **kw) -> RunConfig:
     return RunConfig(**base)
 
 
-def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def mjx_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, int]:
+    """One uninterrupted 4000-step MJX VARP run (its directory, what it printed, and the size of the
+    loop's jit cache before it), shared by the tests below (they copy it before changing it)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("mjx") / "run"
+    compiled = mjx_loop._run_chunks._cache_size()
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        run_cli.main(_cfg(out, steps=4000))
+    return out, printed.getvalue(), compiled
+
+
+def test_mjx_run_end_to_end_and_resume(mjx_run, tmp_path):
     """A preference run on the jitted loop: feedback sessions happen, the learned reward is trained,
     metrics/eval/checkpoints land in the usual run directory, and --resume continues it."""
-    out = tmp_path / "run"
-    compiled = mjx_loop._run_chunks._cache_size()
-    run_cli.main(_cfg(out, steps=4000))
-    printed = capsys.readouterr().out
+    import shutil
+
+    src, printed, compiled = mjx_run
     assert "backend: MJX" in printed and "first MJX device call done in" in printed
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 4000 and rows[-1]["episodes"] == 4
     assert (out / "checkpoints" / "LATEST").exists()
@@ -172,6 +188,58 @@ def test_mjx_run_end_to_end_and_resume(tmp_path, capsys):
     assert [e["step"] > 0 and e["seconds"] > 0 for e in firsts] == [True, True]  # each process's first call
     # the entropy and learned-reward phases, and the resumed run, use one compiled loop
     assert mjx_loop._run_chunks._cache_size() - compiled <= 1
+
+
+def _rows(out: Path, name: str) -> list[dict]:
+    """``name``.jsonl without its timing columns (the only ones two equal runs may differ in)."""
+    rows = [json.loads(x) for x in (out / f"{name}.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time") and k != "steps_per_s"} for r in rows]
+
+
+def test_mjx_resume_mid_episode_equals_the_uninterrupted_run(mjx_run, tmp_path, monkeypatch):
+    """Interrupted at step 3000 (750 control steps into the episodes) and resumed, an MJX run logs
+    exactly what the uninterrupted run logs and ends in the same state. This needs the constraint
+    solver's warm start in the checkpoint: with qpos/qvel alone the runs part from the step after
+    the resume (measured: eval returns differ from the next evaluation on)."""
+    import pickle
+
+    from varp_jax.run_io import RunInterrupted
+
+    src = mjx_run[0]
+    out = tmp_path / "run"
+    real_stop = mjx_loop._stop_if_asked
+
+    def stop_at_3000(learners: list, stop) -> None:
+        if learners[0].step >= 3000 and stop.signame is None:
+            stop.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
+        real_stop(learners, stop)
+
+    monkeypatch.setattr(mjx_loop, "_stop_if_asked", stop_at_3000)
+    with pytest.raises(RunInterrupted):
+        run_cli.main(_cfg(out, steps=4000))
+    monkeypatch.setattr(mjx_loop, "_stop_if_asked", real_stop)
+    assert (out / "checkpoints" / "step_000003000").exists()
+    run_cli.main(_cfg(out, steps=4000, resume=True))
+    for name in ("eval", "metrics"):
+        assert _rows(out, name) == _rows(src, name), name
+    assert [r["step"] for r in _rows(out, "eval")] == [1000, 2000, 3000, 4000]
+
+    def final(o: Path) -> tuple[dict, list]:
+        import orbax.checkpoint as ocp
+
+        d = o / "checkpoints" / "step_000004000"
+        with open(d / "host.pkl", "rb") as f:
+            host = pickle.load(f)
+        arrays = ocp.StandardCheckpointer().restore((d / "jax").absolute())
+        return host, jax.tree_util.tree_flatten_with_path(arrays)[0]
+
+    (ha, ja), (hb, jb) = final(src), final(out)
+    assert hb["env_fields"] == list(mjx_loop.ENV_FIELDS)
+    for k in ("store", "prefs", "schedule", "rng", "episodes", "step"):
+        assert pickle.dumps(ha[k]) == pickle.dumps(hb[k]), k  # the 4 episodes with their paths, labels
+    assert [p for p, _ in ja] == [p for p, _ in jb] and len(ja) > 20
+    for (path, x), (_, y) in zip(ja, jb, strict=True):  # ring, SAC/reward params, env states, keys
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
 
 
 def _ring(L: int, B: int, d: int, key: jax.Array) -> mjx_loop.Ring:

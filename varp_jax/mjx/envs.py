@@ -222,12 +222,14 @@ def make_mjx_task(
     )
 
 
-def set_state(task: MJXTask, qpos: Any, qvel: Any) -> EnvState:
-    """A batch ``[B]`` at given ``qpos``/``qvel`` (e.g. copied from the CPU backend, for tests)."""
+def set_state(task: MJXTask, qpos: Any, qvel: Any, **fields: Any) -> EnvState:
+    """A batch ``[B]`` at given ``qpos``/``qvel`` (e.g. copied from the CPU backend, for tests), and
+    any other :class:`mjx.Data` fields given (e.g. ``qacc_warmstart``, the constraint solver's
+    starting point, which a checkpoint needs for the next steps to equal the uninterrupted ones)."""
     qpos, qvel = jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)
 
-    def one(qp, qv):
-        return task._refresh(mjx.make_data(task.model).replace(qpos=qp, qvel=qv))
+    def one(qp, qv, kw):
+        return task._refresh(mjx.make_data(task.model).replace(qpos=qp, qvel=qv, **kw))
 
-    data = jax.vmap(one)(qpos, qvel)
+    data = jax.vmap(one)(qpos, qvel, fields)
     return EnvState(data, jax.vmap(task.observe)(data), jnp.zeros((), jnp.int32))

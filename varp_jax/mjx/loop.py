@@ -179,6 +179,9 @@ def _entropy_relabel(ring: Ring, key: jax.Array) -> Ring:
 ENTROPY_BLOCK = 8192  # ring rows per k-NN block of the entropy relabel (temp memory ~ 8192 x 4102 x 4 B)
 
 
+# the mjx.Data fields a checkpoint holds: the state, the Newton solver's warm start (the next step's
+# starting point) and the physics time; everything else is recomputed from them on restore
+ENV_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time")
 PHASES = ("true", "learned", "entropy")  # which reward the SAC updates of a chunk learn from
 
 
@@ -336,6 +339,7 @@ class MJXTrainer(Trainer):
             jax.tree.map(jnp.copy, self.reward_state.params),
         )
         self.replay = _RingReplay(self)
+        self._env_fields = ENV_FIELDS
         self._init_host_side(labeller, store_size=max(100, self.m_eps))
         self._render_env = None
 
@@ -351,11 +355,15 @@ class MJXTrainer(Trainer):
     # ------------------------------------------------------------------ checkpoints
     def jax_state(self) -> dict[str, Any]:
         c = self.carry
-        env = {"qpos": c.env.data.qpos, "qvel": c.env.data.qvel, "t": c.env.t}
-        return {"carry": c._replace(env=env), "reward": self.reward_state, "key": self.key}
+        d = c.env.data
+        env = {f: getattr(d, f) for f in self._env_fields}
+        return {"carry": c._replace(env={**env, "t": c.env.t}), "reward": self.reward_state, "key": self.key}
 
     def _restore_like(self, host: dict[str, Any]) -> dict[str, Any]:
         """The ring keeps the capacity it was created with (``--steps`` may grow on ``--resume``)."""
+        # checkpoints before 12-17 hold qpos/qvel only: restore those (the solver's warm start and the
+        # physics time then start again from zero, so such a resume is close, not exact)
+        self._env_fields = tuple(host.get("env_fields", ("qpos", "qvel")))
         cap = int(host.get("capacity", self.capacity))
         if cap != self.capacity:
             self.capacity = cap
@@ -366,12 +374,14 @@ class MJXTrainer(Trainer):
         return self.jax_state()
 
     def host_state(self) -> dict[str, Any]:
-        return {**self._host_side_state(), "capacity": self.capacity}
+        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(self._env_fields)}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         c = jax_state["carry"]
-        env = set_state(self.task, c.env["qpos"], c.env["qvel"])
+        extra = {f: jnp.asarray(c.env[f]) for f in self._env_fields if f not in ("qpos", "qvel")}
+        env = set_state(self.task, c.env["qpos"], c.env["qvel"], **extra)
         self.carry = Carry(env._replace(t=jnp.asarray(c.env["t"], jnp.int32)), *c[1:])
+        self._env_fields = ENV_FIELDS  # the next checkpoint holds them all
         self.reward_state, self.key = jax_state["reward"], jax_state["key"]
         self._load_host_side(host)
 
