@@ -271,3 +271,26 @@ def test_entropy_relabel_memory_stays_small_at_1m_rows():
     if mem is None:
         pytest.skip("this backend reports no memory analysis")
     assert mem.temp_size_in_bytes < 2e9, mem.temp_size_in_bytes
+
+
+def test_checkpoint_without_env_fields_restores_qpos_qvel(tmp_path):
+    """A checkpoint written before the warm start was saved (its host state has no ``env_fields``)
+    restores into qpos/qvel only; the checkpoints after it hold every field of ``ENV_FIELDS``."""
+    from varp_jax.train import resolve
+
+    t = mjx_loop.MJXTrainer(resolve(_cfg(tmp_path / "run", steps=4000)))
+    try:
+        assert set(t.jax_state()["carry"].env) == {*mjx_loop.ENV_FIELDS, "t"}
+        host = t.host_state()
+        assert host["env_fields"] == list(mjx_loop.ENV_FIELDS)
+        del host["env_fields"]
+        old = t._restore_like(host)
+        assert set(old["carry"].env) == {"qpos", "qvel", "t"}
+        qpos = np.asarray(t.carry.env.data.qpos)
+        assert np.any(np.asarray(t.carry.env.data.qacc_warmstart))  # cheetah's 200 settling steps
+        t.load(old, host)
+        np.testing.assert_array_equal(np.asarray(t.carry.env.data.qpos), qpos)
+        assert not np.any(np.asarray(t.carry.env.data.qacc_warmstart))  # not in the checkpoint: zero
+        assert t.host_state()["env_fields"] == list(mjx_loop.ENV_FIELDS)
+    finally:
+        t.close()
