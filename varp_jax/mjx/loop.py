@@ -339,7 +339,6 @@ class MJXTrainer(Trainer):
             jax.tree.map(jnp.copy, self.reward_state.params),
         )
         self.replay = _RingReplay(self)
-        self._env_fields = ENV_FIELDS
         self._init_host_side(labeller, store_size=max(100, self.m_eps))
         self._render_env = None
 
@@ -353,17 +352,16 @@ class MJXTrainer(Trainer):
         self.carry = self.carry._replace(sac=value)
 
     # ------------------------------------------------------------------ checkpoints
-    def jax_state(self) -> dict[str, Any]:
+    def jax_state(self, env_fields: tuple[str, ...] = ENV_FIELDS) -> dict[str, Any]:
         c = self.carry
-        d = c.env.data
-        env = {f: getattr(d, f) for f in self._env_fields}
+        env = {f: getattr(c.env.data, f) for f in env_fields}
         return {"carry": c._replace(env={**env, "t": c.env.t}), "reward": self.reward_state, "key": self.key}
 
     def _restore_like(self, host: dict[str, Any]) -> dict[str, Any]:
         """The ring keeps the capacity it was created with (``--steps`` may grow on ``--resume``)."""
         # checkpoints before 12-17 hold qpos/qvel only: restore those (the solver's warm start and the
         # physics time then start again from zero, so such a resume is close, not exact)
-        self._env_fields = tuple(host.get("env_fields", ("qpos", "qvel")))
+        fields = tuple(host.get("env_fields", ("qpos", "qvel")))
         cap = int(host.get("capacity", self.capacity))
         if cap != self.capacity:
             self.capacity = cap
@@ -371,17 +369,16 @@ class MJXTrainer(Trainer):
             self.carry = init_carry(
                 self.task, self.key, self.r.num_envs, cap, self.m_eps, c.sac, c.reward_params
             )
-        return self.jax_state()
+        return self.jax_state(fields)
 
     def host_state(self) -> dict[str, Any]:
-        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(self._env_fields)}
+        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(ENV_FIELDS)}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         c = jax_state["carry"]
-        extra = {f: jnp.asarray(c.env[f]) for f in self._env_fields if f not in ("qpos", "qvel")}
+        extra = {f: jnp.asarray(v) for f, v in c.env.items() if f not in ("qpos", "qvel", "t")}
         env = set_state(self.task, c.env["qpos"], c.env["qvel"], **extra)
         self.carry = Carry(env._replace(t=jnp.asarray(c.env["t"], jnp.int32)), *c[1:])
-        self._env_fields = ENV_FIELDS  # the next checkpoint holds them all
         self.reward_state, self.key = jax_state["reward"], jax_state["key"]
         self._load_host_side(host)
 
