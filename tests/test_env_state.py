@@ -177,6 +177,35 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
         assert "restored the 2 episodes in progress at step 6" in capsys.readouterr().out
         assert rows.pop() == ("events", {"step": 6, "event": "episodes_restored", "num_envs": 2})
         assert L._env_snaps is None  # used once
+    # --seeds: a seed whose checkpoint holds states continues its episodes, one without resets only its own
+    with EnvPool("walker", 4, seed=5, backend="process", num_workers=2) as pool:
+        fresh = pool.reset()
+        for _ in range(3):
+            pool.step(np.full((4, pool.act_dim), 0.3))
+        snaps = pool.snapshot()
+        for _ in range(2):
+            pool.step(np.full((4, pool.act_dim), -0.3))
+        rows.clear()
+        logs = [SimpleNamespace(write=lambda name, row, s=s: rows.append((s, name, row))) for s in range(2)]
+        L0 = SimpleNamespace(resumed=True, _env_snaps=snaps[:2], env_ids=range(0, 2), step=12, log=logs[0])
+        L1 = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2, 4), step=12, log=logs[1])
+        obs = _start_episodes([L0, L1], pool)
+        np.testing.assert_array_equal(obs[:2], np.stack([s["env"]["obs"] for s in snaps[:2]]))
+        np.testing.assert_array_equal(obs[2:], fresh[2:])
+        out = capsys.readouterr().out
+        assert "restored the 2 episodes in progress at step 12" in out
+        assert "the other 2 episodes in progress at step 12 were reset" in out
+        assert rows == [(0, "events", {"step": 12, "event": "episodes_restored", "num_envs": 2}),
+                        (1, "events", {"step": 12, "event": "episodes_reset",
+                                       "reason": "the checkpoint holds no environment states"})]
+        # the pool goes on from exactly there: env 0 as the snapshot, env 2 as a fresh episode
+        now = pool.snapshot()
+        assert len(now[0]["rewards"]) == 3 and len(now[2]["rewards"]) == 0
+        one = pool.reset(indices=[1])  # a partial reset touches only the envs named
+        np.testing.assert_array_equal(one[0], fresh[1])
+        assert len(pool.snapshot([0])[0]["rewards"]) == 3
+        with pytest.raises(ValueError, match="got 2 seeds for 1 envs"):
+            pool.reset([1, 2], indices=[0])
     with EnvPool("nostate-test", 2, seed=0, backend="sync") as pool:
         pool.reset()
         L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4, log=log)

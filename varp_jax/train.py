@@ -868,7 +868,8 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
 def _start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
     """The observations ``[S * N, d]`` to act on first: a resumed run continues the episodes that were
     in progress at its checkpoint (:meth:`EnvPool.restore`); a new run, or a checkpoint without
-    environment states (older, or a task without ``Env.get_state``/``set_state``), resets the envs."""
+    environment states (older, or a task without ``Env.get_state``/``set_state``), resets the envs.
+    Seed by seed: with ``--seeds``, a seed whose checkpoint holds no states resets only its own envs."""
     resumed = [L.resumed for L in learners]
     snaps = [L._env_snaps for L in learners]
     for L in learners:
@@ -876,24 +877,32 @@ def _start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
     if not any(resumed):
         return pool.reset()
     step = learners[0].step
-    if all(s is not None and len(s) == len(L.env_ids) for s, L in zip(snaps, learners, strict=True)):
+    ok = [s is not None and len(s) == len(L.env_ids) for s, L in zip(snaps, learners, strict=True)]
+    rows: dict[int, np.ndarray] = {}
+    why = "the checkpoint holds no environment states"
+    kept = [i for L, good in zip(learners, ok, strict=True) if good for i in L.env_ids]
+    if kept:
         try:
-            obs = pool.restore([x for sn in snaps for x in sn])
+            got = pool.restore([x for sn, good in zip(snaps, ok, strict=True) if good for x in sn], kept)
+            rows.update(zip(kept, got, strict=True))
         except NotImplementedError as e:
-            why = str(e)
+            why, ok = str(e), [False] * len(learners)
+    for L, good in zip(learners, ok, strict=True):
+        if good:
+            L.log.write("events", {"step": step, "event": "episodes_restored", "num_envs": len(L.env_ids)})
         else:
-            print(f"restored the {pool.num_envs} episodes in progress at step {step:,} (their records and "
-                  f"environment states)")
-            for L in learners:
-                L.log.write("events", {"step": step, "event": "episodes_restored",
-                                       "num_envs": len(L.env_ids)})
-            return obs
-    else:
-        why = "the checkpoint holds no environment states"
-    print(f"the episodes in progress at step {step:,} were reset: {why}")
-    for L in learners:
-        L.log.write("events", {"step": step, "event": "episodes_reset", "reason": why})
-    return pool.reset()
+            L.log.write("events", {"step": step, "event": "episodes_reset", "reason": why})
+    back = [i for L, good in zip(learners, ok, strict=True) if not good for i in L.env_ids]
+    if back:
+        rows.update(zip(back, pool.reset(indices=back), strict=True))
+    n_kept = pool.num_envs - len(back)
+    if n_kept:
+        print(f"restored the {n_kept} episodes in progress at step {step:,} (their records and "
+              f"environment states)")
+    if back:
+        which = f"the other {len(back)} episodes" if n_kept else "the episodes"
+        print(f"{which} in progress at step {step:,} were reset: {why}")
+    return np.stack([rows[i] for i in range(pool.num_envs)])
 
 
 def _stop_if_asked(learners: list[Trainer], stop: GracefulStop) -> None:

@@ -247,11 +247,21 @@ class EnvPool:
             return [self.seed + i for i in range(self.num_envs)]
         return [int(x) for x in self.seed]
 
-    def reset(self, seeds: Sequence[int] | None = None) -> np.ndarray:
-        """Reset env ``i`` with its seed (:meth:`env_seeds`, or ``seeds[i]``); returns ``[N, obs_dim]``."""
-        if seeds is not None and len(seeds) != self.num_envs:
-            raise ValueError(f"got {len(seeds)} seeds for {self.num_envs} envs")
-        return np.stack(self._call("reset", self.env_seeds() if seeds is None else [int(x) for x in seeds]))
+    def reset(self, seeds: Sequence[int] | None = None, indices: Sequence[int] | None = None) -> np.ndarray:
+        """Reset env ``i`` with its seed (:meth:`env_seeds`, or ``seeds[i]``); returns ``[N, obs_dim]``.
+        With ``indices``, only those envs are reset (``seeds`` then holds one seed per index, default
+        their :meth:`env_seeds`), the others are left as they are, and the result is
+        ``[len(indices), obs_dim]``."""
+        idx = list(range(self.num_envs) if indices is None else indices)
+        if seeds is None:
+            own = self.env_seeds()
+            seeds = [own[i] for i in idx]
+        if len(seeds) != len(idx):
+            raise ValueError(f"got {len(seeds)} seeds for {len(idx)} envs")
+        if indices is None:
+            return np.stack(self._call("reset", [int(x) for x in seeds]))
+        out = self._call_some("reset", {i: int(x) for i, x in zip(idx, seeds, strict=True)})
+        return np.stack([out[i] for i in idx])
 
     def snapshot(self, indices: Sequence[int] | None = None) -> list[dict[str, Any]]:
         """A picklable snapshot of each env's episode in progress (env ``i`` for ``i`` in ``indices``,
