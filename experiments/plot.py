@@ -1,7 +1,7 @@
 """Plot runs: ``python -m experiments.plot RUN_DIR... [--out DIR]``.
 
 Reads each run directory written by ``experiments/run.py`` (``config.json``, ``eval.jsonl``,
-``metrics.jsonl``, optionally ``pref_accuracy.json``), groups the runs by (task, method, lam) from
+``metrics.jsonl``, optionally ``pref_accuracy.json``), groups the runs by (task, method, lam, backend) from
 ``config.json`` so that several seeds of one configuration become one curve (mean, with a min-max
 or standard-deviation band), and writes PNGs to ``--out``:
 
@@ -30,7 +30,7 @@ from varp_jax.run_io import read_jsonl
 FIGSIZE = (6.4, 4.0)  # inches
 DPI = 100  # -> 640 x 400 pixel images
 
-GroupKey = tuple[str, str, float]
+GroupKey = tuple[str, str, float, str]  # task, method, lam, backend ("cpu" or "mjx")
 
 
 @dataclass
@@ -45,10 +45,12 @@ class Run:
 
     @property
     def key(self) -> GroupKey:
-        """(task, method, lam): the configuration this run is one seed of."""
+        """(task, method, lam, backend): the configuration this run is one seed of (runs written before
+        the MJX backend have no ``backend``: the CPU one)."""
         c = self.config
         method = c.get("run", {}).get("method", c.get("method", "?"))
-        return str(c.get("task", "?")), str(method), float(c.get("lam", 0.0) or 0.0)
+        return (str(c.get("task", "?")), str(method), float(c.get("lam", 0.0) or 0.0),
+                str(c.get("backend", "cpu")))
 
     @property
     def seed(self) -> int:
@@ -82,7 +84,7 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
 
 
 def group_runs(runs: Sequence[Run]) -> dict[GroupKey, list[Run]]:
-    """Runs grouped by (task, method, lam), groups and seeds in a stable order."""
+    """Runs grouped by (task, method, lam, backend), groups and seeds in a stable order."""
     groups: dict[GroupKey, list[Run]] = {}
     for r in runs:
         groups.setdefault(r.key, []).append(r)
@@ -125,8 +127,9 @@ def aggregate(curves: Sequence[tuple[np.ndarray, np.ndarray]], band: Literal["mi
 
 
 def _label(key: GroupKey, n: int) -> str:
-    task, method, lam = key
-    return f"{task} {method} λ={lam:g}" + (f" ({n} seeds)" if n > 1 else "")
+    task, method, lam, backend = key
+    where = "" if backend == "cpu" else f" [{backend.upper()}]"
+    return f"{task} {method} λ={lam:g}{where}" + (f" ({n} seeds)" if n > 1 else "")
 
 
 def _new_figure():

@@ -15,11 +15,14 @@ EXPECTED_SHAPE = (round(plot.FIGSIZE[1] * plot.DPI), round(plot.FIGSIZE[0] * plo
 
 
 def write_run(root: Path, name: str, *, method: str = "varp", lam: float = 0.01, seed: int = 0,
-              offset: float = 0.0, pref_acc: list[float | None] | None = None) -> Path:
+              offset: float = 0.0, pref_acc: list[float | None] | None = None, backend: str | None = None
+              ) -> Path:
     d = root / name
     d.mkdir(parents=True)
-    (d / "config.json").write_text(json.dumps({"task": "soccer", "family": "metaworld", "lam": lam,
-                                                "run": {"method": method, "seed": seed}}))
+    cfg = {"task": "soccer", "family": "metaworld", "lam": lam, "run": {"method": method, "seed": seed}}
+    if backend is not None:
+        cfg["backend"] = backend
+    (d / "config.json").write_text(json.dumps(cfg))
     steps = [1000, 2000, 3000]
     (d / "eval.jsonl").write_text("".join(
         json.dumps({"time": 0.0, "step": s, "eval_return": 10.0 * i + offset,
@@ -44,9 +47,9 @@ def test_group_runs_puts_seeds_together(two_seeds: list[Path], tmp_path: Path) -
     other = write_run(tmp_path / "runs", "soccer-pebble-s0", method="pebble", lam=0.0)
     runs = [plot.load_run(p) for p in [*two_seeds, other]]
     groups = plot.group_runs(runs)
-    assert list(groups) == [("soccer", "pebble", 0.0), ("soccer", "varp", 0.01)]
-    assert [r.seed for r in groups[("soccer", "varp", 0.01)]] == [0, 1]
-    assert len(groups[("soccer", "pebble", 0.0)]) == 1
+    assert list(groups) == [("soccer", "pebble", 0.0, "cpu"), ("soccer", "varp", 0.01, "cpu")]
+    assert [r.seed for r in groups[("soccer", "varp", 0.01, "cpu")]] == [0, 1]
+    assert len(groups[("soccer", "pebble", 0.0, "cpu")]) == 1
     assert len(runs[0].metrics) == 3  # torn line dropped
     # a folder of run directories expands to them
     assert plot.find_runs([tmp_path / "runs"]) == sorted([*two_seeds, other])
@@ -96,6 +99,15 @@ def test_one_curve_per_group(two_seeds: list[Path], tmp_path: Path, monkeypatch:
     assert "2 seeds" in label and "varp" in label
     assert y == [2.0, 12.0, 22.0]  # mean of offsets 0 and 4
     assert captured["bands"] == 1
+    # the same configuration on the MJX backend is a curve of its own, labelled so
+    mjx = write_run(tmp_path / "more", "soccer-varp-mjx-s0", backend="mjx", offset=100.0)
+    cpu = write_run(tmp_path / "more", "soccer-varp-cpu-s0", backend="cpu", offset=4.0)
+    both = plot.group_runs([plot.load_run(p) for p in [*two_seeds, mjx, cpu]])
+    assert list(both) == [("soccer", "varp", 0.01, "cpu"), ("soccer", "varp", 0.01, "mjx")]
+    assert len(both[("soccer", "varp", 0.01, "cpu")]) == 3  # no "backend" in config.json: the CPU one
+    plot.plot_curves(both, [("eval", "eval_return", "-")], "return", "t", tmp_path / "b.png")
+    labels = sorted(lb for lb, _ in captured["lines"])  # type: ignore[attr-defined]
+    assert labels == ["soccer varp λ=0.01 (3 seeds)", "soccer varp λ=0.01 [MJX]"]
     # nothing to plot -> no file
     assert plot.plot_curves(groups, [("eval", "no_such_column", "-")], "y", "t", tmp_path / "n.png") is None
     assert not (tmp_path / "n.png").exists()
