@@ -22,6 +22,7 @@ from pathlib import Path
 
 from varp_jax.config import RunConfig
 from varp_jax.launch import make_trainer
+from varp_jax.run_io import read_jsonl
 from varp_jax.train import resolve
 
 
@@ -38,7 +39,7 @@ def run_one(task: str, backend: str, seed: int, a: argparse.Namespace) -> list[d
     t0 = time.time()
     make_trainer(r).run()
     print(f"{task} {backend} seed {seed}: {time.time() - t0:.0f} s", flush=True)
-    return [json.loads(x) for x in (out / "eval.jsonl").read_text().splitlines()]
+    return read_jsonl(out / "eval.jsonl")
 
 
 def main() -> None:
