@@ -97,7 +97,10 @@ def main(cfg: RunConfig) -> dict | list[dict]:
     from varp_jax.train import MultiSeedTrainer
 
     if r.backend == "mjx":
-        print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}")
+        where = ("in dm_control on the host" + (", beside the device loop" if cfg.async_eval else "")
+                 if cfg.mjx_eval == "host" else "in MJX on the device")
+        print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}; "
+              f"evaluations {where}")
     summaries = make_trainer(r).run() if len(rs) == 1 else MultiSeedTrainer(rs).run()
     summaries = summaries if isinstance(summaries, list) else [summaries]
     for q, summary in zip(rs, summaries, strict=True):

@@ -9,6 +9,7 @@ from __future__ import annotations
 # before mujoco: importing varp_jax.envs picks a headless GL backend (mujoco fixes it on import)
 import varp_jax.envs  # isort: skip # noqa: F401
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -294,3 +295,43 @@ def test_checkpoint_without_env_fields_restores_qpos_qvel(tmp_path):
         assert t.host_state()["env_fields"] == list(mjx_loop.ENV_FIELDS)
     finally:
         t.close()
+
+
+def test_host_evaluation_is_the_cpu_backends_and_device_evaluation_still_runs(tmp_path):
+    """``--mjx-eval host`` (the default) evaluates an MJX run's policy exactly as the CPU backend
+    evaluates the same parameters (its dm_control pool, seeds and deterministic actor); ``device``
+    is an MJX rollout, whose returns differ (other initial states, float32 physics) but are finite."""
+    from varp_jax.train import Trainer, resolve
+
+    cfg = _cfg(tmp_path / "mjx", steps=4000, method="sac", labeller="auto", eval_episodes=3)
+    t = mjx_loop.MJXTrainer(resolve(cfg))
+    c = Trainer(resolve(_cfg(tmp_path / "cpu", steps=4000, method="sac", labeller="auto", eval_episodes=3,
+                             backend="cpu")))
+    try:
+        # a policy that is not the initial one: the actor's weights, scaled
+        params = jax.tree.map(lambda x: 3.0 * x, t.sac_state.actor_params)
+        t.sac_state = t.sac_state.replace(actor_params=params)
+        c.sac_state = c.sac_state.replace(actor_params=jax.tree.map(jnp.copy, params))
+        first, second = t.evaluate(), t.evaluate()
+        assert first != second  # the second evaluation starts new episodes (new seeds)
+        want = c.evaluate()
+        np.testing.assert_allclose(first["eval_return"], want["eval_return"], rtol=1e-5)
+        np.testing.assert_allclose(second["eval_return"], c.evaluate()["eval_return"], rtol=1e-5)
+        t.r = dataclasses.replace(t.r, run=dataclasses.replace(t.r.run, mjx_eval="device"))
+        dev = t.evaluate()
+        assert set(dev) == {"eval_return"} and np.isfinite(dev["eval_return"])
+        assert dev["eval_return"] != first["eval_return"]
+    finally:
+        t.close()
+        c.close()
+    with pytest.raises(ValueError, match="--mjx-eval host"):
+        resolve(dataclasses.replace(cfg, async_eval=True, mjx_eval="device"))
+
+
+def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp_path):
+    """``--async-eval`` on the MJX backend: each evaluation runs on the host while the device loop
+    goes on, and eval.jsonl and metrics.jsonl hold what the synchronous run logged."""
+    out = tmp_path / "run"
+    run_cli.main(_cfg(out, steps=4000, async_eval=True))
+    for name in ("eval", "metrics"):
+        assert _rows(out, name) == _rows(mjx_run[0], name), name

@@ -86,7 +86,8 @@ class RunConfig:
     """Run each evaluation in a background thread (its episodes step in the evaluation pool's own worker
     processes) while training goes on, instead of stopping the loop for it. Needs the host actor: the
     evaluated policy is the host actor's copy at the evaluation's step, so the eval rows are the same
-    as without it. A checkpoint waits for an evaluation in flight; the last step's runs in the foreground."""
+    as without it. A checkpoint waits for an evaluation in flight; the last step's runs in the foreground.
+    With --backend mjx it needs --mjx-eval host (the default), which evaluates a host copy of the policy."""
     eval_every: int | None = None
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10
@@ -119,5 +120,10 @@ class RunConfig:
     mjx_solver_iterations: int = 10
     """MJX backend: at most this many Newton iterations of the constraint solver (dm_control: 100 to a
     1e-8 tolerance; 10 matches it to 1e-5 on one step, see tests/test_mjx.py)."""
+    mjx_eval: Literal["host", "device"] = "host"
+    """MJX backend: where evaluations run. host: in dm_control on the CPU (the CPU backend's evaluation
+    pool and a host copy of the policy: the reference simulator, the CPU backend's own numbers, and
+    --async-eval can run it beside the device loop). device: an MJX rollout inside one jitted call
+    (1,000 control steps one after another: 20 to 36 s per walker evaluation on an H200)."""
     progress: bool = True
     """Show a progress bar."""

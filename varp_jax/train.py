@@ -145,9 +145,13 @@ def resolve(cfg: RunConfig) -> Resolved:
     host_actor = (jax.default_backend() != "cpu") if cfg.host_actor is None else cfg.host_actor
     if cfg.backend == "mjx":
         host_actor = False  # the MJX loop acts inside its own device call
-    if cfg.async_eval and not host_actor:
-        raise ValueError("--async-eval evaluates the host actor's copy of the policy: add --host-actor "
-                         "(the MJX backend evaluates inside its own device call: drop --async-eval)")
+    if cfg.mjx_eval not in ("host", "device"):
+        raise ValueError(f"--mjx-eval must be 'host' or 'device', got {cfg.mjx_eval!r}")
+    if cfg.async_eval and cfg.backend == "mjx" and cfg.mjx_eval == "device":
+        raise ValueError("--async-eval runs evaluations on the host beside the device loop: use it with "
+                         "--mjx-eval host (the default), not device")
+    if cfg.async_eval and cfg.backend != "mjx" and not host_actor:
+        raise ValueError("--async-eval evaluates the host actor's copy of the policy: add --host-actor")
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,

@@ -7,7 +7,8 @@ insertion into a device ring ``[L, B, ...]``, the torso path of the episode) fol
 queries at the schedule's steps (the finished episodes of ``M`` environments come back to the host's
 :class:`~varp_jax.preferences.EpisodeStore`, and the final frames a VLM needs are rendered there by
 MuJoCo from the MJX states), reward-model training (the same jitted ``reward_model.train``), the
-relabelling of the ring (on the device), logging, evaluation (a jitted rollout) and checkpoints.
+relabelling of the ring (on the device), logging, evaluation (by default in dm_control on the host,
+like the CPU backend's; ``--mjx-eval device``: a jitted MJX rollout) and checkpoints.
 
 Episodes of a batch are aligned (no early terminations in walker/cheetah), so calls end at episode
 boundaries or inside an episode, never across one, and the host reads each finished episode once.
@@ -32,7 +33,15 @@ from varp_jax import sac
 from varp_jax.entropy import knn_distance
 from varp_jax.mjx.envs import EnvState, MJXTask, make_mjx_task, set_state
 from varp_jax.run_io import GracefulStop, NonFiniteError
-from varp_jax.train import Resolved, Trainer, _progress, _stop_if_asked, with_labeller
+from varp_jax.train import (
+    Resolved,
+    Trainer,
+    _act_deterministic,
+    _host,
+    _progress,
+    _stop_if_asked,
+    with_labeller,
+)
 
 
 class Ring(NamedTuple):
@@ -340,6 +349,7 @@ class MJXTrainer(Trainer):
         )
         self.replay = _RingReplay(self)
         self._init_host_side(labeller, store_size=max(100, self.m_eps))
+        self._env_snap_error: str | None = None  # (the evaluation pool's snapshot checks it)
         self._render_env = None
 
     # sac_state lives in the carry (Trainer's feedback/reset/evaluate code reads and writes it)
@@ -372,7 +382,8 @@ class MJXTrainer(Trainer):
         return self.jax_state(fields)
 
     def host_state(self) -> dict[str, Any]:
-        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(ENV_FIELDS)}
+        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(ENV_FIELDS),
+                "eval": self._eval_snapshot()}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         c = jax_state["carry"]
@@ -381,6 +392,8 @@ class MJXTrainer(Trainer):
         self.carry = Carry(env._replace(t=jnp.asarray(c.env["t"], jnp.int32)), *c[1:])
         self.reward_state, self.key = jax_state["reward"], jax_state["key"]
         self._load_host_side(host)
+        ev = host.get("eval") or {}  # --mjx-eval host: where the evaluation pool stood
+        self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
 
     # ------------------------------------------------------------------ host side of episodes
     def _frame(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -423,9 +436,21 @@ class MJXTrainer(Trainer):
         self.carry = c._replace(ep=c.ep._replace(track=c.ep.track.at[0].set(track0)))
 
     def evaluate(self) -> dict[str, float]:
-        n = self.r.run.eval_episodes
-        ret = eval_rollout(self.task, self.carry.sac, self._split(), n)
+        """``--mjx-eval host`` (default): the CPU backend's evaluation (dm_control envs in worker
+        processes, the deterministic policy on a host copy of the parameters); ``device``: one
+        jitted MJX rollout of ``eval_episodes`` environments."""
+        if self.r.run.mjx_eval == "host":
+            return super().evaluate()
+        ret = eval_rollout(self.task, self.carry.sac, self._split(), self.r.run.eval_episodes)
         return {"eval_return": float(jnp.mean(ret))}
+
+    def _eval_policy(self) -> Any:
+        """The deterministic policy of this step on the host CPU: a copy of the actor's parameters
+        (the carry holding them is donated to the next device call, and --async-eval evaluates while
+        that call runs)."""
+        params = jax.device_put(self.carry.sac.actor_params, _host(), may_alias=False)
+        spec = self.carry.sac.actor_spec
+        return lambda obs: np.asarray(_act_deterministic(params, obs, spec))
 
     # ------------------------------------------------------------------ main loop
     def _run(self) -> dict[str, Any]:
