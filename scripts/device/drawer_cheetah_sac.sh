@@ -7,5 +7,5 @@ T0=$(date +%s)
 (timeout 560 python3 -m experiments.run --task cheetah --method sac --out runs/cheetah-sac-s0 --resume > $OUT/cheetah.log 2>&1; echo "cheetah rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/cheetah.log) & P="$P $!"
 wait $P; P=""; kill $M
 save runs/drawer-open-sac-s0 drawer; save runs/cheetah-sac-s0 cheetah
-tail -1 $OUT/drawer.log $OUT/cheetah.log; tail -2 runs/*/eval.jsonl
+tail -n 1 $OUT/drawer.log $OUT/cheetah.log; tail -n 2 runs/*/eval.jsonl
 finish

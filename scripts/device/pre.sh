@@ -29,7 +29,7 @@ mjx_benches() {  # mjx_benches SECONDS: bench_mjx for walker and cheetah at 1024
     timeout "$1" python3 -m benchmarks.bench_mjx --tasks $t --envs $b --lock /tmp/bench.lock --name bench_mjx_${t}_$b > $OUT/bench_mjx_${t}_$b.log 2>&1 & pids="$pids $!"
   done; done
   wait $pids; echo "benches wall $(( $(date +%s) - t0 )) s"
-  for f in $OUT/bench_mjx_*.log; do tail -3 $f; done
+  for f in $OUT/bench_mjx_*.log; do tail -n 3 $f; done
   cp runs/benchmarks/*.json $OUT/ 2>/dev/null
 }
 sac_alone() {  # sac_alone TASK MARGIN: TASK's SAC on the true reward (its preset's 500k), alone on the card,
@@ -39,7 +39,7 @@ sac_alone() {  # sac_alone TASK MARGIN: TASK's SAC on the true reward (its prese
   timeout $(( $(left) - $2 )) python3 -m experiments.run --task $1 --method sac --out runs/$1-sac-s0 --resume > $OUT/$1.log 2>&1
   echo "$1 rc $? wall $(( $(date +%s) - t0 )) s" | tee -a $OUT/$1.log
   kill $m; save runs/$1-sac-s0 $1
-  tr '\r' '\n' < $OUT/$1.log | grep -v "^ *$" | tail -3; tail -2 runs/$1-sac-s0/eval.jsonl
+  tr '\r' '\n' < $OUT/$1.log | grep -v "^ *$" | tail -n 3; tail -n 2 runs/$1-sac-s0/eval.jsonl
 }
 syncer() {  # every 20 s: every run's logs (not checkpoints) into one archive, $OUT/sync.tgz (a call
   # returns only a few files, so one archive, not a folder per run; a call cut short still returns it)

@@ -16,10 +16,10 @@ sac_run() {  # sac_run TASK
 }
 for t in walker cheetah drawer-open; do sac_run $t & P="$P $!"; done
 wait $P; P=""; kill $M
-for t in walker cheetah drawer-open; do save runs/$t-sac-s0 $t-sac; tr '\r' '\n' < $OUT/$t.log | grep -v "^ *$" | tail -2; tail -1 runs/$t-sac-s0/eval.jsonl; done
-[ $(left) -gt 60 ] && timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.bench_sac --full --unroll 1 8 2>&1 | tee $OUT/bench_sac.log | tail -30
+for t in walker cheetah drawer-open; do save runs/$t-sac-s0 $t-sac; tr '\r' '\n' < $OUT/$t.log | grep -v "^ *$" | tail -2; tail -n 1 runs/$t-sac-s0/eval.jsonl; done
+[ $(left) -gt 60 ] && timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.bench_sac --full --unroll 1 8 2>&1 | tee $OUT/bench_sac.log | tail -n 30
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
 # XLA command buffers (CUDA graphs) that also take in the scan's while loop: MetaWorld sizes only
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-[ $(left) -gt 30 ] && XLA_FLAGS=$CB timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_sac --full --settings metaworld --ks 1 100 1000 --no-seeds 2>&1 | tee $OUT/bench_sac_cmdbuf.log | tail -12
+[ $(left) -gt 30 ] && XLA_FLAGS=$CB timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_sac --full --settings metaworld --ks 1 100 1000 --no-seeds 2>&1 | tee $OUT/bench_sac_cmdbuf.log | tail -n 12
 finish

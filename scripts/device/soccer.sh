@@ -14,7 +14,7 @@ if [ $rc -ne 0 ] && [ $rc -ne 124 ] && [ $(left) -gt 250 ]; then  # failed early
   echo "soccer varp (device actor) rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/soccer_varp.log
 fi
 kill $M; save runs/soccer-varp-s0 soccer_varp
-tr '\r' '\n' < $OUT/soccer_varp.log | grep -v "^ *$" | tail -3; tail -1 runs/soccer-varp-s0/eval.jsonl
-[ $(left) -gt 60 ] && timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_end_to_end --full --tasks soccer --steps 15000 --modes device host async 2>&1 | tee $OUT/bench_e2e.log | tail -12
+tr '\r' '\n' < $OUT/soccer_varp.log | grep -v "^ *$" | tail -3; tail -n 1 runs/soccer-varp-s0/eval.jsonl
+[ $(left) -gt 60 ] && timeout $(( $(left) - 5 )) python3 -m benchmarks.bench_end_to_end --full --tasks soccer --steps 15000 --modes device host async 2>&1 | tee $OUT/bench_e2e.log | tail -n 12
 cp runs/benchmarks/*.json $OUT/ 2>/dev/null
 finish

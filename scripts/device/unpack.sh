@@ -7,6 +7,6 @@ cp -rn "$src"/. "$dest"/ 2>/dev/null || true
 [ -f "$dest/sync.tgz" ] && mkdir -p "$dest/sync" && tar xzf "$dest/sync.tgz" -C "$dest/sync"
 cat "$dest/gpu.txt" 2>/dev/null || true
 for e in "$dest"/sync/runs/*/eval.jsonl; do
-  [ -f "$e" ] || continue; echo "== $(basename "$(dirname "$e")"): $(wc -l < "$e") eval rows"; tail -1 "$e" | cut -c1-300
+  [ -f "$e" ] || continue; echo "== $(basename "$(dirname "$e")"): $(wc -l < "$e") eval rows"; tail -n 1 "$e" | cut -c1-300
 done
 grep -h " rc " "$dest"/*.log 2>/dev/null || true
