@@ -5,7 +5,8 @@
 1000). ``--ks`` overrides the K list; ``--unroll 1 4 16`` also times ``update_many`` with
 ``SACConfig.scan_unroll`` > 1. Also times what ``--seeds`` runs per fused call and per policy
 call for 1 and 5 seeds (one device: each seed samples from its own buffer; the policy of all seeds in
-one dispatch). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
+one dispatch). Each row also gives XLA's FLOP count of one update and the GFLOP/s that the measured
+rate implies (arithmetic-bound or not). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
 """
 
 from __future__ import annotations
@@ -66,7 +67,25 @@ def bench_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, ks:
             t = timeit(fused, repeats=repeats)
             rows.append({"setting": name, "mode": "update_many" + (f" unroll {u}" if u > 1 else ""), "K": k,
                          "ms_per_update": 1e3 * t / k, "updates_per_s": k / t})
+    flops = update_flops(cfg, state, data)
+    for r in rows:
+        r["mflop_per_update"] = flops / 1e6
+        r["gflop_per_s"] = flops * r["updates_per_s"] / 1e9
     return rows
+
+
+def update_flops(cfg: sac.SACConfig, state: sac.SACState, data: sac.ReplayData) -> float:
+    """Floating-point operations of one fused step (batch sampling + update), as XLA's cost analysis
+    of the compiled program counts them on this backend (nan where the backend gives none). With the
+    measured updates/s this says whether a setting is bound by arithmetic or by something else
+    (kernel launches, latency): compare the implied GFLOP/s with the device's peak."""
+    step = jax.jit(lambda s, d, k: sac._sample_and_update(s, d, k, cfg))
+    try:
+        cost = step.lower(state, data, jax.random.key(0)).compile().cost_analysis()
+    except Exception:  # a backend without cost analysis
+        return float("nan")
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float((cost or {}).get("flops", float("nan")))
 
 
 def _seed_row(cfg: sac.SACConfig, obs_dim: int, act_dim: int, n: int, k: int, capacity: int,

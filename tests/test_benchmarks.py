@@ -112,3 +112,25 @@ def test_end_to_end_full_runs_the_real_presets(tmp_path):
     # the workers count: the tree's peak is above the trainer's own (ru_maxrss, rss_self_mb, is not a
     # fair comparison: the child inherits this test process's high-water mark)
     assert rows[0]["small"] is False and rows[0]["rss_tree_peak_mb"] > rows[0]["rss_trainer_peak_mb"] + 100
+
+
+def test_update_flops_follow_the_network_and_batch_sizes():
+    """``bench_sac.update_flops`` (XLA's count for one fused step) is at least the critics' forward
+    matmuls, and doubles with the batch (the matmuls dominate)."""
+    import dataclasses
+
+    import jax
+
+    from benchmarks.bench_sac import _data, update_flops
+    from varp_jax import sac
+
+    def flops(hidden: int, batch: int) -> float:
+        cfg = dataclasses.replace(sac.sac_preset("metaworld"), hidden=(hidden, hidden), batch_size=batch)
+        state = sac.init(jax.random.key(0), 39, 4, cfg)
+        return update_flops(cfg, state, _data(jax.random.key(1), 39, 4, 1000))
+
+    base = flops(128, 64)
+    # two critics, one forward each on (obs, act), 2 flops per multiply-add
+    assert base > 2 * 2 * 64 * (43 * 128 + 128 * 128 + 128)
+    assert 1.7 < flops(128, 128) / base < 2.3
+    assert flops(256, 64) / base > 2.5  # the 128x128 layer quadruples
