@@ -274,7 +274,7 @@ class Trainer:
         """Everything on the host a checkpoint holds. The big arrays are VIEWS of the live buffers
         (no transient copy of up to 2 GB at checkpoint time): pickle it before the run goes on."""
         return {**self._host_side_state(), "replay": self.replay.state_dict(copy=False),
-                "envs": self._env_snapshot(), "pending": self.pending, "eval": self._eval_snapshot()}
+                "envs": self._env_snapshot(), "pending": self.pending}
 
     def _eval_snapshot(self) -> dict[str, Any]:
         """Where the evaluation pool stands between two evaluations (a checkpoint waits for the one in
@@ -306,8 +306,6 @@ class Trainer:
         self.replay.load_state_dict(host["replay"])
         self._load_host_side(host)
         self._env_snaps = host.get("envs")  # absent in checkpoints written before they were saved
-        ev = host.get("eval") or {}
-        self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
         self.pending = int(host.get("pending", 0))
         if self.r.host_actor:
             if host.get("act_key") is not None:  # absent when the run was written without the host actor
@@ -321,7 +319,7 @@ class Trainer:
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self._recent_on_host()[-100:],
                 "act_key": None if self.act_key is None else np.asarray(self.act_key),
-                "eval_owed": self._eval_owed}
+                "eval_owed": self._eval_owed, "eval": self._eval_snapshot()}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
         self.step, self.episodes = int(host["step"]), int(host["episodes"])
@@ -333,6 +331,8 @@ class Trainer:
             self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
         self._eval_owed = host.get("eval_owed")  # absent in checkpoints written before --async-eval
+        ev = host.get("eval") or {}  # where the evaluation pool stood (absent in older checkpoints)
+        self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
 
     def _recent_on_host(self) -> list[dict[str, Any]]:
         """``recent`` with the learned returns (device scalars until needed, so that an episode's end

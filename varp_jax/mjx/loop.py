@@ -382,8 +382,7 @@ class MJXTrainer(Trainer):
         return self.jax_state(fields)
 
     def host_state(self) -> dict[str, Any]:
-        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(ENV_FIELDS),
-                "eval": self._eval_snapshot()}
+        return {**self._host_side_state(), "capacity": self.capacity, "env_fields": list(ENV_FIELDS)}
 
     def load(self, jax_state: dict[str, Any], host: dict[str, Any]) -> None:
         c = jax_state["carry"]
@@ -392,8 +391,6 @@ class MJXTrainer(Trainer):
         self.carry = Carry(env._replace(t=jnp.asarray(c.env["t"], jnp.int32)), *c[1:])
         self.reward_state, self.key = jax_state["reward"], jax_state["key"]
         self._load_host_side(host)
-        ev = host.get("eval") or {}  # --mjx-eval host: where the evaluation pool stood
-        self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
 
     # ------------------------------------------------------------------ host side of episodes
     def _frame(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, Any]:
