@@ -12,6 +12,6 @@ run1m() {  # run1m ENVS SECONDS
   save runs/walker-mjx$1-varp-s0 walker_mjx$1_varp
   tr '\r' '\n' < $OUT/walker_mjx$1.log | grep -v "^ *$" | tail -n 4
 }
-run1m 512 200
+run1m 512 250
 run1m 128 $(( $(left) - 15 ))
 kill $M; finish
