@@ -1,17 +1,21 @@
 # bash scripts/device/mjx_1m.sh [SECONDS]: the 1M-step MJX walker VARP run (scripted teacher, evaluations
-# in dm_control on the host beside the loop), timed alone on the card: first at 512 environments (each
-# env runs 1,953 control steps, so one batch of whole 1,000-step episodes ends, at 512k), then at the
-# preset's 128. Resumable (--resume): a second call continues a run cut short.
+# in dm_control on the host beside the loop) timed alone on the card at 512 environments (each env runs
+# 1,953 control steps, so one batch of whole 1,000-step episodes ends, at 512k); then, side by side,
+# SAC on the true walker reward for 500k steps in MJX and in the CPU backend at the same settings
+# (128 envs, utd 1/16). Every run is resumable (--resume): a later call continues one cut short.
 LIM=${1:-580}; source scripts/device/pre.sh
 unset XLA_PYTHON_CLIENT_PREALLOCATE
 memlog $OUT/mem_mjx.txt; M=$!
-run1m() {  # run1m ENVS SECONDS
-  local t0=$(date +%s)
-  timeout $2 python3 -m experiments.run --task walker --backend mjx --num-envs $1 --async-eval --steps 1000000 --log-every 10000 --out runs/walker-mjx$1-varp-s0 --resume > $OUT/walker_mjx$1.log 2>&1
-  echo "mjx walker varp $1 envs rc $? wall $(( $(date +%s) - t0 )) s" | tee -a $OUT/walker_mjx$1.log
-  save runs/walker-mjx$1-varp-s0 walker_mjx$1_varp
-  tr '\r' '\n' < $OUT/walker_mjx$1.log | grep -v "^ *$" | tail -n 4
-}
-run1m 512 250
-run1m 128 $(( $(left) - 15 ))
+T0=$(date +%s)
+timeout 250 python3 -m experiments.run --task walker --backend mjx --num-envs 512 --async-eval --steps 1000000 --log-every 10000 --out runs/walker-mjx512-varp-s0 --resume > $OUT/walker_mjx512.log 2>&1
+echo "mjx walker varp 512 envs rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker_mjx512.log
+save runs/walker-mjx512-varp-s0 walker_mjx512_varp
+tr '\r' '\n' < $OUT/walker_mjx512.log | grep -v "^ *$" | tail -n 4
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+T0=$(date +%s)
+(timeout $(( $(left) - 15 )) python3 -m experiments.run --task walker --backend mjx --async-eval --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_mjx_sac.log) & P="$P $!"
+(timeout $(( $(left) - 15 )) python3 -m experiments.run --task walker --method sac --steps 500000 --num-envs 128 --utd 0.0625 --out runs/walker-cpu128-sac-s0 --resume > $OUT/walker_cpu128_sac.log 2>&1; echo "cpu128 sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_cpu128_sac.log) & P="$P $!"
+wait $P; P=""
+save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
+tail -n 1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -n 1 runs/walker-*-sac-s0/eval.jsonl
 kill $M; finish
