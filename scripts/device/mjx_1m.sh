@@ -11,6 +11,7 @@ timeout 250 python3 -m experiments.run --task walker --backend mjx --num-envs 51
 echo "mjx walker varp 512 envs rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker_mjx512.log
 save runs/walker-mjx512-varp-s0 walker_mjx512_varp
 tr '\r' '\n' < $OUT/walker_mjx512.log | grep -v "^ *$" | tail -n 4
+[ $(left) -lt 120 ] && { echo "no time left for the SAC comparison"; kill $M; finish; exit 0; }
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s)
 (timeout $(( $(left) - 15 )) python3 -m experiments.run --task walker --backend mjx --async-eval --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_mjx_sac.log) & P="$P $!"
