@@ -372,9 +372,16 @@ class Trainer:
 
     # ------------------------------------------------------------------ phases
     def _phase_reward(self) -> str:
+        """Which reward SAC learns from now: ``true`` (SAC), ``entropy`` (PEBBLE's unsupervised
+        phase) or ``learned``. The unsupervised phase lasts the seed and unsupervised steps, and after
+        them until the first feedback session: that session waits for finished episodes (walker's
+        come at step ``1000 * num_envs``), and until it the reward model is untrained."""
         if not self.pref_based:
             return "true"
-        if self.step < self.r.seed_steps + self.r.unsup_steps and self.schedule.sessions == 0:
+        if self.schedule.sessions == 0 and (
+            self.step < self.r.seed_steps + self.r.unsup_steps
+            or self.r.feedback.max_feedback > 0
+        ):
             return "entropy"
         return "learned"
 
