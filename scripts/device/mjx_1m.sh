@@ -7,7 +7,7 @@ LIM=${1:-580}; source scripts/device/pre.sh
 unset XLA_PYTHON_CLIENT_PREALLOCATE
 memlog $OUT/mem_mjx.txt; M=$!
 T0=$(date +%s)
-timeout 250 python3 -m experiments.run --task walker --backend mjx --num-envs 512 --async-eval --steps 1000000 --log-every 10000 --out runs/walker-mjx512-varp-s0 --resume > $OUT/walker_mjx512.log 2>&1
+timeout $(( LIM < 290 ? LIM - 40 : 250 )) python3 -m experiments.run --task walker --backend mjx --num-envs 512 --async-eval --steps 1000000 --log-every 10000 --out runs/walker-mjx512-varp-s0 --resume > $OUT/walker_mjx512.log 2>&1
 echo "mjx walker varp 512 envs rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker_mjx512.log
 save runs/walker-mjx512-varp-s0 walker_mjx512_varp
 tr '\r' '\n' < $OUT/walker_mjx512.log | grep -v "^ *$" | tail -n 4
