@@ -12,11 +12,5 @@ echo "mjx walker varp 512 envs rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $O
 save runs/walker-mjx512-varp-s0 walker_mjx512_varp
 tr '\r' '\n' < $OUT/walker_mjx512.log | grep -v "^ *$" | tail -n 4
 [ $(left) -lt 120 ] && { echo "no time left for the SAC comparison"; kill $M; finish; exit 0; }
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
-T0=$(date +%s)
-(timeout $(( $(left) - 15 )) python3 -m experiments.run --task walker --backend mjx --async-eval --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_mjx_sac.log) & P="$P $!"
-(timeout $(( $(left) - 15 )) python3 -m experiments.run --task walker --method sac --steps 500000 --num-envs 128 --utd 0.0625 --out runs/walker-cpu128-sac-s0 --resume > $OUT/walker_cpu128_sac.log 2>&1; echo "cpu128 sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_cpu128_sac.log) & P="$P $!"
-wait $P; P=""
-save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
-tail -n 1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -n 1 runs/walker-*-sac-s0/eval.jsonl
+walker_sac_compare 15
 kill $M; finish

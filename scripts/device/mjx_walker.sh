@@ -9,11 +9,5 @@ timeout $(( $(left) * 70 / 100 > 30 ? $(left) * 70 / 100 : 30 )) python3 -m expe
 echo "mjx walker varp rc $? wall $(( $(date +%s) - T0 )) s" | tee -a $OUT/walker_mjx.log
 kill $M; save runs/walker-mjx-varp-s0 walker_mjx_varp
 tr '\r' '\n' < $OUT/walker_mjx.log | grep -v "^ *$" | tail -n 4
-export XLA_PYTHON_CLIENT_PREALLOCATE=false
-T0=$(date +%s)
-(timeout $(left) python3 -m experiments.run --task walker --backend mjx --async-eval --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_mjx_sac.log) & P="$P $!"
-(timeout $(left) python3 -m experiments.run --task walker --method sac --steps 500000 --num-envs 128 --utd 0.0625 --out runs/walker-cpu128-sac-s0 --resume > $OUT/walker_cpu128_sac.log 2>&1; echo "cpu128 sac rc $? wall $(( $(date +%s) - T0 )) s" >> $OUT/walker_cpu128_sac.log) & P="$P $!"
-wait $P; P=""
-save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
-tail -n 1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -n 1 runs/walker-*-sac-s0/eval.jsonl
+walker_sac_compare 0
 finish

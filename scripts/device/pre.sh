@@ -41,6 +41,17 @@ sac_alone() {  # sac_alone TASK MARGIN: TASK's SAC on the true reward (its prese
   kill $m; save runs/$1-sac-s0 $1
   tr '\r' '\n' < $OUT/$1.log | grep -v "^ *$" | tail -n 3; tail -n 2 runs/$1-sac-s0/eval.jsonl
 }
+walker_sac_compare() {  # walker_sac_compare MARGIN: SAC on the true walker reward, 500k steps, in MJX and
+  # in the CPU backend at the same settings (128 envs, utd 1/16), side by side until MARGIN seconds
+  # before the call's end; both resumable; logs and the last evals into $OUT
+  local t0=$(date +%s) p=""
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  (timeout $(( $(left) - $1 )) python3 -m experiments.run --task walker --backend mjx --async-eval --method sac --steps 500000 --out runs/walker-mjx-sac-s0 --resume > $OUT/walker_mjx_sac.log 2>&1; echo "mjx sac rc $? wall $(( $(date +%s) - t0 )) s" >> $OUT/walker_mjx_sac.log) & p="$p $!"
+  (timeout $(( $(left) - $1 )) python3 -m experiments.run --task walker --method sac --steps 500000 --num-envs 128 --utd 0.0625 --out runs/walker-cpu128-sac-s0 --resume > $OUT/walker_cpu128_sac.log 2>&1; echo "cpu128 sac rc $? wall $(( $(date +%s) - t0 )) s" >> $OUT/walker_cpu128_sac.log) & p="$p $!"
+  wait $p
+  save runs/walker-mjx-sac-s0 walker_mjx_sac; save runs/walker-cpu128-sac-s0 walker_cpu128_sac
+  tail -n 1 $OUT/walker_mjx_sac.log $OUT/walker_cpu128_sac.log; tail -n 1 runs/walker-*-sac-s0/eval.jsonl
+}
 syncer() {  # every 20 s: every run's logs (not checkpoints) into one archive, $OUT/sync.tgz (a call
   # returns only a few files, so one archive, not a folder per run; a call cut short still returns it)
   while true; do sleep 20; sync_once; done &
