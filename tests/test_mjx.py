@@ -264,6 +264,24 @@ def test_entropy_relabel_in_blocks_equals_one_pass(monkeypatch):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want).reshape(64, 128), rtol=1e-6)
 
 
+def test_entropy_relabel_of_a_partly_filled_ring_covers_the_filled_rows_only(monkeypatch):
+    """20 of 64 time rows written (2,560 flat rows): those get the one-pass entropy; the blocks past
+    them are not computed and keep their reward."""
+    from varp_jax.entropy import knn_distance
+
+    ring, key = _ring(64, 128, 24, jax.random.key(2)), jax.random.key(3)
+    ring = ring._replace(filled=jnp.asarray(20, jnp.int32), ptr=jnp.asarray(20, jnp.int32),
+                         reward=jnp.full((64, 128), -7.0))
+    monkeypatch.setattr(mjx_loop, "ENTROPY_BLOCK", 1000)  # 3 blocks cover the 2,560 rows
+    got = np.asarray(jax.jit(mjx_loop._entropy_relabel)(ring, key).reward).reshape(-1)
+    data = mjx_loop._ring_data(ring, True)
+    idx = jax.random.randint(jax.random.split(key)[0], (10_000,), 0, data.size)
+    full = data.next_obs[idx]
+    want = knn_distance(data.next_obs[:2560], full, k=5) / jnp.std(knn_distance(full[:2048], full, k=5))
+    np.testing.assert_allclose(got[:2560], np.asarray(want), rtol=1e-6)
+    assert np.all(got[2560:3000] != -7.0) and np.all(got[3000:] == -7.0)
+
+
 def test_entropy_relabel_memory_stays_small_at_1m_rows():
     """A 1M-row ring (1024 envs) must not need one [1M, 4096] distance tile (33 GB before blocking)."""
     shapes = jax.eval_shape(lambda: _ring(1_000_000 // 1024, 1024, 24, jax.random.key(0)))  # no allocation

@@ -177,11 +177,19 @@ def _entropy_relabel(ring: Ring, key: jax.Array) -> Ring:
     idx = jax.random.randint(k1, (10_000,), 0, jnp.maximum(data.size, 1))
     full = data.next_obs[idx]
     scale = jnp.maximum(jnp.std(knn_distance(full[:2048], full, k=5)), 1e-8)
-    q = data.next_obs  # the whole ring in blocks: one [N, 4096] distance tile is N * 32 kB (33 GB at 1M)
+    # the filled rows in blocks (one [N, 4096] distance tile is N * 32 kB: 33 GB at 1M rows); the rows
+    # not yet written keep their reward (they are never sampled), so the cost grows with the fill
+    q = data.next_obs
     n, blk = q.shape[0], min(ENTROPY_BLOCK, q.shape[0])
     nb = -(-n // blk)
-    blocks = jnp.pad(q, ((0, nb * blk - n), (0, 0))).reshape(nb, blk, q.shape[1])
-    ent = jax.lax.map(lambda x: knn_distance(x, full, k=5), blocks).reshape(-1)[:n] / scale
+    q = jnp.pad(q, ((0, nb * blk - n), (0, 0)))
+    out = jnp.pad(ring.reward.reshape(-1), (0, nb * blk - n))
+
+    def block(i, out):
+        x = jax.lax.dynamic_slice_in_dim(q, i * blk, blk)
+        return jax.lax.dynamic_update_slice_in_dim(out, knn_distance(x, full, k=5) / scale, i * blk, 0)
+
+    ent = jax.lax.fori_loop(0, jnp.minimum(-(-data.size // blk), nb), block, out)[:n]
     return ring._replace(reward=ent.reshape(ring.reward.shape))
 
 
