@@ -69,8 +69,6 @@ def jax_device() -> str:
 def main(cfg: RunConfig) -> dict | list[dict]:
     cfgs = split_seeds(cfg)
     rs = [check(c) for c in cfgs]
-    if len(rs) > 1 and rs[0].backend == "mjx":
-        raise SystemExit("error: --seeds is not supported with --backend mjx yet; start one run per seed")
     r = rs[0]
     if r.labeller == "vlm":
         who = f"VLM {cfg.vlm_model} ({'images with sketches' if r.images == 'sketch' else 'final frames'})"
@@ -101,7 +99,16 @@ def main(cfg: RunConfig) -> dict | list[dict]:
                  if cfg.mjx_eval == "host" else "in MJX on the device")
         print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}; "
               f"evaluations {where}")
-    summaries = make_trainer(r).run() if len(rs) == 1 else MultiSeedTrainer(rs).run()
+    if len(rs) == 1:
+        summaries = make_trainer(r).run()
+    elif r.backend == "mjx":  # one seed's batch already fills the card: the seeds run one after another
+        print(f"MJX: the {len(rs)} seeds run one after another (each its own run directory)")
+        summaries = []
+        for q in rs:
+            print(f"seed {q.run.seed}: {q.out}")
+            summaries.append(make_trainer(q).run())
+    else:
+        summaries = MultiSeedTrainer(rs).run()
     summaries = summaries if isinstance(summaries, list) else [summaries]
     for q, summary in zip(rs, summaries, strict=True):
         (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

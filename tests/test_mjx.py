@@ -353,3 +353,18 @@ def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp
     run_cli.main(_cfg(out, steps=4000, async_eval=True))
     for name in ("eval", "metrics"):
         assert _rows(out, name) == _rows(mjx_run[0], name), name
+
+
+def test_mjx_seeds_run_one_after_another(mjx_run, tmp_path):
+    """``--seeds`` on the MJX backend: one run directory per seed, run in turn. Seed 0 logs exactly
+    what the single seed-0 run logs; seed 1 differs; --resume of the finished seeds adds nothing."""
+    out = tmp_path / "seeds"
+    summaries = run_cli.main(_cfg(out, steps=4000, seeds="0,1"))
+    assert [s["steps"] for s in summaries] == [4000, 4000]
+    for name in ("eval", "metrics"):
+        assert _rows(out / "s0", name) == _rows(mjx_run[0], name), name
+    assert _rows(out / "s1", "eval") != _rows(out / "s0", "eval")
+    assert json.loads((out / "s1" / "config.json").read_text())["run"]["seed"] == 1
+    before = {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")}
+    run_cli.main(_cfg(out, steps=4000, seeds="0,1", resume=True))
+    assert {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")} == before
