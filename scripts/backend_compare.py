@@ -1,7 +1,8 @@
 """MJX against the CPU (dm_control) backend: SAC on the true reward, the same settings, on a CPU.
 
     python scripts/backend_compare.py [--task walker] [--steps 150000] [--seeds 0 1] [--hidden 256]
-        [--batch 256] [--num-envs 16] [--utd 0.25] [--backends cpu mjx] [--out runs/backend-compare]
+        [--batch 256] [--num-envs 16] [--utd 0.25] [--backends cpu mjx] [--method sac]
+        [--out runs/backend-compare]
 
 A learning check of the MJX backend that fits this machine's 2 cores: for each seed and backend it runs
 SAC on the environment's true reward with a smaller network than the DMC preset (``--hidden`` x 2,
@@ -9,7 +10,8 @@ SAC on the environment's true reward with a smaller network than the DMC preset 
 deterministic evaluation returns side by side. Each run is an ordinary run directory (``eval.jsonl``,
 ``metrics.jsonl``), resumable with the same command, so the table can be plotted with
 ``python -m experiments.plot``. The full-size comparison (the presets, 500k steps) is
-``scripts/device/mjx_walker.sh`` on the GPU machine.
+``scripts/device/mjx_walker.sh`` on the GPU machine. ``--method varp`` (or ``pebble``) compares the
+backends on the learned reward instead, with the scripted teacher and the task's feedback preset.
 """
 
 from __future__ import annotations
@@ -26,11 +28,16 @@ from varp_jax.run_io import read_jsonl
 from varp_jax.train import resolve
 
 
+def _tag(a: argparse.Namespace) -> str:
+    """The method in the run directory's name, none for SAC (the directories of earlier comparisons)."""
+    return "" if a.method == "sac" else f"-{a.method}"
+
+
 def run_one(task: str, backend: str, seed: int, a: argparse.Namespace) -> list[dict]:
-    out = Path(a.out) / f"{task}-{backend}-s{seed}"
-    cfg = RunConfig(task=task, method="sac", backend=backend, seed=seed, steps=a.steps, num_envs=a.num_envs,
-                    utd=a.utd, eval_every=a.eval_every, checkpoint_every=a.eval_every, out=str(out),
-                    resume=True, progress=False)
+    out = Path(a.out) / f"{task}{_tag(a)}-{backend}-s{seed}"
+    cfg = RunConfig(task=task, method=a.method, backend=backend, seed=seed, steps=a.steps,
+                    num_envs=a.num_envs, utd=a.utd, eval_every=a.eval_every,
+                    checkpoint_every=a.eval_every, out=str(out), resume=True, progress=False)
     r = resolve(cfg)
     net = dataclasses.replace(r.sac, hidden=(a.hidden, a.hidden), batch_size=a.batch)
     r = dataclasses.replace(r, sac=net)
@@ -48,6 +55,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=150_000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--backends", nargs="+", default=["cpu", "mjx"])
+    ap.add_argument("--method", default="sac", choices=["sac", "pebble", "varp"])
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--num-envs", type=int, default=16)
@@ -66,7 +74,7 @@ def main() -> None:
         steps = sorted({v[k][0] for v in table.values() if k < len(v)})
         vals = [f"{v[k][1]:.0f}" if k < len(v) else "" for v in table.values()]
         print(f"| {' / '.join(f'{s:,}' for s in steps)} | " + " | ".join(vals) + " |")
-    (Path(a.out) / f"{a.task}_table.json").write_text(json.dumps(table, indent=2))
+    (Path(a.out) / f"{a.task}{_tag(a)}_table.json").write_text(json.dumps(table, indent=2))
 
 if __name__ == "__main__":
     main()
