@@ -66,6 +66,13 @@ def jax_device() -> str:
     return f"{d.platform} ({d.device_kind})"
 
 
+def write_summary(q, summary: dict) -> None:
+    """summary.json in the run directory, and its headline figures on stdout."""
+    (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    print(json.dumps({k: summary[k] for k in summary if k in (
+        "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
+
+
 def main(cfg: RunConfig) -> dict | list[dict]:
     cfgs = split_seeds(cfg)
     rs = [check(c) for c in cfgs]
@@ -104,16 +111,16 @@ def main(cfg: RunConfig) -> dict | list[dict]:
     elif r.backend == "mjx":  # one seed's batch already fills the card: the seeds run one after another
         print(f"MJX: the {len(rs)} seeds run one after another (each its own run directory)")
         summaries = []
-        for q in rs:
+        for q in rs:  # each seed's summary is written as it finishes, not after the last seed
             print(f"seed {q.run.seed}: {q.out}")
             summaries.append(make_trainer(q).run())
+            write_summary(q, summaries[-1])
+        return summaries
     else:
         summaries = MultiSeedTrainer(rs).run()
     summaries = summaries if isinstance(summaries, list) else [summaries]
     for q, summary in zip(rs, summaries, strict=True):
-        (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-        print(json.dumps({k: summary[k] for k in summary if k in (
-            "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
+        write_summary(q, summary)
     return summaries[0] if len(rs) == 1 else summaries
 
 if __name__ == "__main__":

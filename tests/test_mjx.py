@@ -355,11 +355,22 @@ def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp
         assert _rows(out, name) == _rows(mjx_run[0], name), name
 
 
-def test_mjx_seeds_run_one_after_another(mjx_run, tmp_path):
+def test_mjx_seeds_run_one_after_another(mjx_run, tmp_path, monkeypatch):
     """``--seeds`` on the MJX backend: one run directory per seed, run in turn. Seed 0 logs exactly
-    what the single seed-0 run logs; seed 1 differs; --resume of the finished seeds adds nothing."""
+    what the single seed-0 run logs, and its summary.json is written before seed 1 starts; seed 1
+    differs; --resume of the finished seeds adds nothing."""
+    import varp_jax.launch as launch
+
     out = tmp_path / "seeds"
+    made, real = [], launch.make_trainer
+
+    def spy(q):  # which seeds' summaries exist when each seed's trainer is made
+        made.append((q.run.seed, sorted(p.parent.name for p in out.glob("s*/summary.json"))))
+        return real(q)
+
+    monkeypatch.setattr(launch, "make_trainer", spy)
     summaries = run_cli.main(_cfg(out, steps=4000, seeds="0,1"))
+    assert made == [(0, []), (1, ["s0"])]
     assert [s["steps"] for s in summaries] == [4000, 4000]
     for name in ("eval", "metrics"):
         assert _rows(out / "s0", name) == _rows(mjx_run[0], name), name
