@@ -4,7 +4,8 @@ Every field of :class:`varp_jax.config.RunConfig` is a flag (``--help`` lists th
 texts). Bad input is refused before any work starts with a message starting ``error:`` and exit
 code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2). SIGINT (Ctrl-C) or SIGTERM
 (``timeout``) writes a checkpoint at the next safe step and exits with code 130; ``--resume``
-continues from it.
+continues from it. A second signal stops at once without a checkpoint (also code 130; ``--resume``
+then continues from the latest checkpoint).
 """
 
 from __future__ import annotations
@@ -123,12 +124,25 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         write_summary(q, summary)
     return summaries[0] if len(rs) == 1 else summaries
 
-if __name__ == "__main__":
+def cli(argv: list[str] | None = None) -> None:
+    """The command line: parse ``argv`` (default ``sys.argv``), run, exit 0; 130 after a signal (with
+    a checkpoint after the first, at once without one after a second). Never returns."""
     from varp_jax.run_io import RunInterrupted
 
     try:
-        main(tyro.cli(RunConfig, description=__doc__))
+        main(tyro.cli(RunConfig, description=__doc__, args=argv))
     except RunInterrupted as e:  # SIGINT/SIGTERM: a checkpoint was written first
         print(f"interrupted: {e}", file=sys.stderr)
         sys.exit(130)
+    except KeyboardInterrupt as e:  # a second signal, or one outside the loop: no checkpoint
+        why = str(e) or "stopped outside the training loop, without a checkpoint"
+        print(f"\ninterrupted: {why}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        # the run has closed its pools and logs; skip the interpreter's shutdown, which would wait for
+        # a device computation still in flight (e.g. minutes of reward-model epochs on a CPU)
+        os._exit(130)
     sys.exit(0)
+
+
+if __name__ == "__main__":
+    cli()

@@ -185,6 +185,35 @@ def test_workers_live_in_their_own_process_group_and_close_cleanly():
     assert not any(p.is_alive() for p in pool._procs)
 
 
+def test_kill_stops_the_workers_under_a_thread_stepping_the_pool():
+    """kill() (a run stopped at once, its --async-eval thread stepping the evaluation pool) ends the
+    workers without the close handshake; the thread's call in progress fails instead of blocking."""
+    import threading
+
+    pool = EnvPool("cheetah", 2, seed=0, backend="process", num_workers=2, action_repeat=8)
+    pool.reset()
+    zero = np.zeros((2, pool.act_dim), np.float32)
+    started, failed = threading.Event(), []
+
+    def stepper():
+        try:
+            while True:
+                pool.step(zero)
+                started.set()
+        except Exception as e:  # noqa: BLE001 - what the thread ends with is the assertion
+            failed.append(e)
+
+    t = threading.Thread(target=stepper, daemon=True)
+    t.start()
+    assert started.wait(60)
+    pool.kill()
+    t.join(timeout=30)
+    assert not t.is_alive() and failed, "the stepping thread still blocks after kill()"
+    assert isinstance(failed[0], (RuntimeError, OSError, EOFError)), repr(failed[0])
+    assert not any(p.is_alive() for p in pool._procs)
+    pool.close()  # a killed pool is closed: nothing left to do
+
+
 def test_pool_autoreset_keeps_episode_record():
     with EnvPool("cheetah", 2, seed=0, backend="sync", render_final=True, action_repeat=8,
                  width=48, height=48) as pool:

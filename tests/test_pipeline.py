@@ -429,6 +429,83 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice
 
 
+_SLOW_SESSION = """
+import dataclasses, os, pathlib
+import varp_jax.train as T
+
+_resolve, _session = T.resolve, T.Trainer.feedback_session
+
+
+def resolve(cfg):  # no early stop: the reward model trains for all of --reward-epochs (1e6: hours)
+    r = _resolve(cfg)
+    return dataclasses.replace(r, reward=dataclasses.replace(r.reward, early_stop_acc=2.0))
+
+
+def feedback_session(self):
+    pathlib.Path(os.environ["IN_SESSION"]).touch()
+    return _session(self)
+
+
+T.resolve, T.Trainer.feedback_session = resolve, feedback_session
+if __name__ == "__main__":
+    from experiments.run import cli
+
+    cli()
+"""
+
+
+def test_second_interrupt_in_a_long_feedback_session_stops_at_once(tmp_path: Path) -> None:
+    """A first Ctrl-C inside a feedback session that would take hours says what the checkpoint waits
+    for and how to stop at once; the second stops the run within seconds (it used to wait for the
+    reward model's device call in flight, here for ever), exit code 130, no worker process left, the
+    latest checkpoint (step 1000) untouched and named as where --resume continues."""
+    import psutil
+
+    script, out, mark, errf = (tmp_path / "slow.py", tmp_path / "run", tmp_path / "in_session",
+                               tmp_path / "err.txt")
+    script.write_text(_SLOW_SESSION)
+    args = [sys.executable, str(script), "--task", "cheetah", "--method", "varp", "--labeller", "scripted",
+            "--small", "--steps", str(STEPS), "--out", str(out), "--eval-episodes", "1", "--log-every",
+            "500", "--checkpoint-every", "1000", "--reward-epochs", "1000000", "--no-progress",
+            "--compile-cache", ""]
+    with open(errf, "w") as err:
+        proc = subprocess.Popen(args, cwd=REPO, env={**_env_no_key(), "IN_SESSION": str(mark)},
+                                stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 400
+        while not mark.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert mark.exists() and proc.poll() is None, errf.read_text()[-2000:]
+        time.sleep(2)  # into the reward-model epochs
+        kids = psutil.Process(proc.pid).children(recursive=True)
+        assert kids  # the env pool's workers
+        os.killpg(proc.pid, signal.SIGINT)
+        while "is under way" not in errf.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        first = errf.read_text()
+        assert "the feedback session at step 2,000 is under way" in first, first[-2000:]
+        assert "continues from the checkpoint at step 1,000" in first
+        time.sleep(2)
+        assert proc.poll() is None  # the first signal waits for the session
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = errf.read_text()
+    assert proc.returncode == 130, err[-2000:]
+    assert took < 30, took
+    assert "stopped at once without a checkpoint; --resume continues from the checkpoint at step 1,000" in err
+    assert (out / "checkpoints" / "LATEST").read_text().strip() == "step_000001000"
+    alive = lambda: [k for k in kids if k.is_running() and k.status() != psutil.STATUS_ZOMBIE]  # noqa: E731
+    gone = time.monotonic() + 10
+    while alive() and time.monotonic() < gone:
+        time.sleep(0.2)
+    assert not alive()
+
+
 def _assert_same(a: Any, b: Any, where: str = "") -> None:
     """Recursive exact equality of nested dicts/lists/arrays (a checkpoint's host state)."""
     if isinstance(a, dict):

@@ -9,6 +9,7 @@ writing never leaves a broken latest checkpoint. The two newest are kept.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -18,6 +19,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +56,18 @@ class RunInterrupted(KeyboardInterrupt):
 
 class GracefulStop:
     """Context manager: the first SIGINT/SIGTERM sets :attr:`signame` (the loop then checkpoints at
-    its next safe point and raises :class:`RunInterrupted`); a second one interrupts at once. Only
-    installs handlers in the main thread; restores the previous ones on exit."""
+    its next safe point and raises :class:`RunInterrupted`); a second one interrupts at once with a
+    plain ``KeyboardInterrupt`` (no checkpoint: the run resumes from the latest one). Only installs
+    handlers in the main thread; restores the previous ones on exit.
 
-    def __init__(self) -> None:
+    ``resume_hint()`` says where a run stopped at once would resume (e.g. "the checkpoint at step
+    2,000"); :meth:`doing` names long work in progress (a feedback session, an evaluation) so that the
+    first signal's message says what the checkpoint waits for."""
+
+    def __init__(self, resume_hint: Callable[[], str] | None = None) -> None:
         self.signame: str | None = None
+        self.busy: tuple[str, float] | None = None  # (what, its start on time.monotonic())
+        self._hint = resume_hint
         self._old: dict[int, Any] = {}
 
     def __enter__(self) -> GracefulStop:
@@ -67,12 +76,36 @@ class GracefulStop:
                 self._old[sig] = signal.signal(sig, self._handle)
         return self
 
+    @contextlib.contextmanager
+    def doing(self, what: str) -> Iterator[None]:
+        """Within it, a first signal's message names ``what`` as the work the checkpoint waits for."""
+        prev, self.busy = self.busy, (what, time.monotonic())
+        try:
+            yield
+        finally:
+            self.busy = prev
+
+    def resume_hint(self) -> str:
+        try:
+            return self._hint() if self._hint is not None else "the latest checkpoint"
+        except Exception:  # noqa: BLE001 - only a message: never fail inside a signal handler
+            return "the latest checkpoint"
+
     def _handle(self, signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
         if self.signame is not None:
-            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping without a checkpoint")
-        self.signame = signal.Signals(signum).name
-        print(f"\n{self.signame}: writing a checkpoint at the next safe step, then stopping "
-              f"(send it again to stop at once)", file=sys.stderr, flush=True)
+            raise KeyboardInterrupt(f"second {name}: stopped at once without a checkpoint; --resume "
+                                    f"continues from {self.resume_hint()}")
+        self.signame = name
+        if self.busy is None:
+            print(f"\n{name}: writing a checkpoint at the next safe step, then stopping "
+                  f"(send it again to stop at once)", file=sys.stderr, flush=True)
+            return
+        what, t = self.busy
+        print(f"\n{name}: {what} is under way ({time.monotonic() - t:.0f} s so far); the checkpoint is "
+              f"written when it ends, then the run stops. Send {name} again to stop at once without a "
+              f"checkpoint (--resume then continues from {self.resume_hint()}).", file=sys.stderr,
+              flush=True)
 
     def __exit__(self, *exc: Any) -> None:
         for sig, handler in self._old.items():

@@ -253,6 +253,7 @@ class Trainer:
         self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
         self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
+        self._stop: GracefulStop | None = None  # the running loop's signal handler (names long work)
         self.timers: dict[str, float] = {}
         self.sac_info: dict[str, float] = {}  # the losses of the last SAC call that was checked
         self._sac_pending: Any = None  # the metrics of a SAC call still on the device (not checked)
@@ -532,11 +533,25 @@ class Trainer:
         (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
         try:
             return self._run()
+        except KeyboardInterrupt as e:
+            if not isinstance(e, RunInterrupted):  # stopped at once: no waiting for an evaluation
+                self.abandon_eval()
+            raise
         finally:
             self.close()
 
     def _run(self) -> dict[str, Any]:
         return run_learners([self], self.pool)[0]
+
+    def abandon_eval(self) -> None:
+        """A run stopped at once (a second Ctrl-C): drop the evaluation in flight (--async-eval) and
+        kill its pool's workers, so that closing does not wait for its episodes (the evaluation
+        thread then ends on the broken pipe; its error is not reported)."""
+        if self._eval_future is None:
+            return
+        self._eval_future = None
+        if self._eval_pool is not None:
+            self._eval_pool.kill()
 
     def close(self) -> None:
         """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
@@ -586,7 +601,8 @@ class Trainer:
         n = self.step - prev if prev is not None else r.num_envs
         if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
             tc = time.perf_counter()
-            self.feedback_session()
+            with self._doing(f"the feedback session at step {self.step:,}"):
+                self.feedback_session()
             self._timed("feedback", tc)
         last = self.step >= r.steps
         if self.step // r.run.log_every != (self.step - n) // r.run.log_every or last:
@@ -608,10 +624,22 @@ class Trainer:
             return
         if eval_due:
             tc = time.perf_counter()
-            self.log.write("eval", {"step": self.step, **self.evaluate()})
+            with self._doing(f"the evaluation at step {self.step:,}"):
+                self.log.write("eval", {"step": self.step, **self.evaluate()})
             self._timed("eval", tc)
         if ckpt_due:
             self.checkpoint_now()
+
+    def _doing(self, what: str) -> contextlib.AbstractContextManager:
+        """Names long work for a first SIGINT/SIGTERM's message (:meth:`GracefulStop.doing`)."""
+        return self._stop.doing(what) if self._stop is not None else contextlib.nullcontext()
+
+    def resume_hint(self) -> str:
+        """Where ``--resume`` would continue this run now (for a stop without a checkpoint)."""
+        latest = self.ckpt.latest()
+        if latest is None:
+            return "nothing: no checkpoint has been written yet (the run starts over)"
+        return f"the checkpoint at step {int(latest.name.removeprefix('step_')):,}"
 
     def checkpoint_now(self) -> Path:
         """Write a checkpoint at the current step unless the latest one is already there."""
@@ -866,7 +894,9 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
     t0, s0 = time.time(), learners[0].step
     bar = _progress(r.steps, s0, r.run.progress)
     try:
-        with GracefulStop() as stop:  # SIGINT/SIGTERM: checkpoint at the next safe step, then stop
+        with GracefulStop(learners[0].resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint at the
+            for L in learners:  # next safe step, then stop
+                L._stop = stop
             _loop(learners, pool, obs, k_steps, t0, s0, bar, stop)
         for L in learners:
             L.collect_updates()
@@ -986,6 +1016,11 @@ class MultiSeedTrainer:
     def run(self) -> list[dict[str, Any]]:
         try:
             return run_learners(self.learners, self.pool)
+        except KeyboardInterrupt as e:
+            if not isinstance(e, RunInterrupted):  # stopped at once (see Trainer.run)
+                for L in self.learners:
+                    L.abandon_eval()
+            raise
         finally:
             for L in self.learners:
                 L.close()

@@ -332,6 +332,18 @@ class EnvPool:
             if p.is_alive():
                 p.terminate()
 
+    def kill(self) -> None:
+        """Stop the worker processes at once (SIGKILL), without the orderly ``close`` handshake: for a
+        run stopped at once while another thread is stepping this pool (its call then fails on the
+        broken pipe). A ``sync`` pool has no workers to kill: it is left for :meth:`close`."""
+        if self._closed or self.backend == "sync":
+            return
+        self._closed = True
+        for p in self._procs:
+            p.kill()
+        for p in self._procs:
+            p.join(timeout=5)
+
     def __enter__(self) -> EnvPool:
         return self
 

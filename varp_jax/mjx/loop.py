@@ -466,7 +466,8 @@ class MJXTrainer(Trainer):
         info: dict[str, float] = {}
         events = [r.run.log_every, r.eval_every, r.checkpoint_every]
         try:
-            with GracefulStop() as stop:  # SIGINT/SIGTERM: checkpoint after the call in flight, stop
+            with GracefulStop(self.resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint after the call in
+                self._stop = stop  # flight, then stop
                 info = self._loop(t0, s0, bar, events, stop)
         finally:
             bar.close()
@@ -494,18 +495,19 @@ class MJXTrainer(Trainer):
             # every leaf committed to the device: a carry mixing committed leaves (restored, or set by
             # the host between calls) with uncommitted ones is a new signature to jit and recompiles
             self.carry = jax.device_put(self.carry, self._device)
-            self.carry, m = run_chunks(
-                self.task,
-                self.carry,
-                jnp.asarray(n, jnp.int32),
-                k_steps=K,
-                n_updates=self.n_updates,
-                seed_steps=r.seed_steps,
-                phase=self._phase_reward(),
-                cfg=r.sac,
-                predict=self._predict_static if self.pref_based else None,
-            )
-            m = jax.device_get(m)
+            with self._doing(f"the device call for steps {self.step:,} to {self.step + n * per_chunk:,}"):
+                self.carry, m = run_chunks(
+                    self.task,
+                    self.carry,
+                    jnp.asarray(n, jnp.int32),
+                    k_steps=K,
+                    n_updates=self.n_updates,
+                    seed_steps=r.seed_steps,
+                    phase=self._phase_reward(),
+                    cfg=r.sac,
+                    predict=self._predict_static if self.pref_based else None,
+                )
+                m = jax.device_get(m)
             sec = self._timed("device_loop", tc)
             prev = self.step
             self.step += n * per_chunk
