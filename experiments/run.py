@@ -91,10 +91,19 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "
               f"[--vlm-model gpt-4o --vlm-base-url URL])")
     print("run directory: " + ", ".join(q.out for q in rs))
-    from varp_jax.run_io import enable_compile_cache
+    from varp_jax.run_io import RunDirBusy, enable_compile_cache, run_dir_lock
 
     cache = enable_compile_cache(cfg.compile_cache)
     print(f"compilation cache: {cache}" if cache else "compilation cache: off")
+    try:
+        with run_dir_lock(q.out for q in rs):  # one process per run directory
+            return _train(cfg, rs)
+    except RunDirBusy as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
+    r = rs[0]
     for q in rs:
         out = Path(q.out)
         out.mkdir(parents=True, exist_ok=True)

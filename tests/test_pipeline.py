@@ -325,6 +325,62 @@ def test_out_dir_with_another_run_is_refused(tmp_path: Path) -> None:
     assert run_cli.check(small_cfg(out, "pebble", resume=True)).task == "cheetah-run"
 
 
+def _hold_lock(d: Path) -> subprocess.Popen:
+    """A child process that takes ``d``'s run lock and sleeps (it prints ``locked`` once it holds it)."""
+    code = ("import sys, time; from varp_jax.run_io import run_dir_lock\n"
+            "with run_dir_lock([sys.argv[1]]):\n    print('locked', flush=True); time.sleep(600)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(d)], cwd=REPO, env=_env_no_key(),
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "locked"
+    return proc
+
+
+def test_a_second_process_in_the_same_run_dir_is_refused(tmp_path: Path) -> None:
+    from varp_jax.run_io import RunDirBusy, run_dir_lock
+
+    out = tmp_path / "run"
+    proc = _hold_lock(out)
+    try:
+        busy = rf"error: .*run is in use by another process \(pid {proc.pid}\)"
+        with pytest.raises(SystemExit, match=busy):
+            run_cli.main(small_cfg(out, "pebble", resume=True))
+        assert not (out / "config.json").exists()  # refused before it wrote anything
+        with pytest.raises(RunDirBusy), run_dir_lock([tmp_path / "free", out]):
+            pass
+        with run_dir_lock([tmp_path / "free"]):  # the lock it took before the refusal was let go
+            pass
+    finally:
+        proc.kill()
+        proc.wait(30)
+    # the kernel drops a killed holder's lock: no stale lock is left behind
+    with run_dir_lock([out]):
+        assert (out / ".lock").read_text().strip() == str(os.getpid())
+    with run_dir_lock([out]):  # and one process can take it again after letting it go
+        pass
+
+
+def test_a_save_removes_what_a_dead_writer_left(tmp_path: Path) -> None:
+    root = tmp_path / "checkpoints"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait(30)
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        left = root / f".tmp_step_000000500_{dead.pid}"
+        busy = root / f".tmp_step_000001000_{alive.pid}"
+        for d in (left, busy):
+            (d / "jax").mkdir(parents=True)
+            (d / "host.pkl").write_bytes(b"partial")
+        ck = Checkpointer(root)
+        path = ck.save(1000, {"w": np.arange(3.0)}, {"step": 1000})
+        assert not left.exists()  # its writer is gone: removed
+        assert busy.exists()  # a live writer's (another run's, wrongly in this directory): kept
+        assert ck.latest() == path == root / "step_000001000"
+        assert ck.restore({"w": np.zeros(3)})[1] == {"step": 1000}
+    finally:
+        alive.kill()
+        alive.wait(30)
+
+
 def test_cli_exit_codes_and_help() -> None:
     env = _env_no_key()
     bad = subprocess.run([sys.executable, "-m", "experiments.run", "--task", "nope", "--small"], cwd=REPO,

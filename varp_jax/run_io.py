@@ -4,7 +4,11 @@ Checkpoints: ``checkpoints/step_<N>/`` holds ``jax/`` (orbax: SAC and reward-mod
 optimiser states, the PRNG key) and ``host.pkl`` (replay buffer, preference buffer, episode
 store, query schedule, numpy RNG, counters). A checkpoint is written under a temporary name and
 renamed into place only when complete, then ``LATEST`` is replaced atomically, so a crash while
-writing never leaves a broken latest checkpoint. The two newest are kept.
+writing never leaves a broken latest checkpoint. The two newest are kept; the temporary directory of
+a writer that died mid-write is removed by the next save.
+
+A run directory is written by one process at a time: :func:`run_dir_lock` holds ``<out>/.lock``
+(``flock``, released by the kernel when the process dies, so a killed run leaves no stale lock).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +46,57 @@ def enable_compile_cache(path: str | os.PathLike | None) -> str | None:
     p.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(p))
     return str(p)
+
+
+class RunDirBusy(RuntimeError):
+    """Another live process holds the run directory's lock (see :func:`run_dir_lock`)."""
+
+
+@contextlib.contextmanager
+def run_dir_lock(dirs: Iterable[str | os.PathLike]) -> Iterator[None]:
+    """Hold an exclusive lock on ``<dir>/.lock`` of every directory in ``dirs`` (created if needed)
+    for the block. Two processes in one run directory (``--resume`` started twice, say) would
+    interleave checkpoints and metrics rows; the second is refused with :class:`RunDirBusy`, naming
+    the first one's pid. A no-op where ``fcntl`` is missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    held: list[Any] = []
+    try:
+        for d in dirs:
+            d = Path(d)
+            d.mkdir(parents=True, exist_ok=True)
+            f = open(d / ".lock", "a+")  # noqa: SIM115 - held open for the block
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                who = f.read().strip() or "unknown"
+                f.close()
+                raise RunDirBusy(f"{d} is in use by another process (pid {who}); wait for it to "
+                                 f"finish or stop it, or choose another --out") from None
+            f.seek(0)
+            f.truncate()
+            f.write(f"{os.getpid()}\n")
+            f.flush()
+            held.append(f)
+        yield
+    finally:
+        for f in held:
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -135,6 +190,7 @@ class Checkpointer:
 
         self.root.mkdir(parents=True, exist_ok=True)
         final = self.root / f"step_{step:09d}"
+        self.remove_stale()
         tmp = self.root / f".tmp_step_{step:09d}_{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
@@ -153,6 +209,18 @@ class Checkpointer:
         for old in sorted(self.root.glob("step_*"))[:-self.keep]:
             shutil.rmtree(old, ignore_errors=True)
         return final
+
+    def remove_stale(self) -> list[Path]:
+        """Remove the temporary directories of writers that died mid-write (a hard stop or a kill
+        during a save; they can hold a replay buffer's worth of data). Those of live processes stay.
+        Returns what was removed."""
+        gone = []
+        for t in self.root.glob(".tmp_step_*_*"):
+            pid = t.name.rsplit("_", 1)[-1]
+            if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+                shutil.rmtree(t, ignore_errors=True)
+                gone.append(t)
+        return gone
 
     def restore(self, like_jax_state: Any) -> tuple[Any, dict[str, Any]]:
         """``(jax_state, host_state)`` of the latest checkpoint; ``like_jax_state`` gives the structure:
