@@ -345,6 +345,11 @@ def test_a_second_process_in_the_same_run_dir_is_refused(tmp_path: Path) -> None
         with pytest.raises(SystemExit, match=busy):
             run_cli.main(small_cfg(out, "pebble", resume=True))
         assert not (out / "config.json").exists()  # refused before it wrote anything
+        import varp_jax
+
+        with pytest.raises(RunDirBusy, match=f"pid {proc.pid}"):  # the library entry point too
+            varp_jax.run_training(small_cfg(out, "pebble", resume=True))
+        assert not (out / "checkpoints").exists() and not (out / "metrics.jsonl").exists()
         with pytest.raises(RunDirBusy), run_dir_lock([tmp_path / "free", out]):
             pass
         with run_dir_lock([tmp_path / "free"]):  # the lock it took before the refusal was let go

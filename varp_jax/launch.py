@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any
 
 from varp_jax.config import RunConfig
+from varp_jax.run_io import run_dir_lock
 from varp_jax.train import Resolved, Trainer, resolve
 
 
@@ -26,6 +27,9 @@ def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> di
     * ``reward_net``: a zero-argument factory of a ``flax.linen.Module`` mapping
       ``[..., obs_dim + act_dim] -> [..., 1]``, used for every reward-model member instead of the
       MLP (:attr:`~varp_jax.reward_model.RewardConfig.net`).
+
+    The run directory is locked for the run (:func:`~varp_jax.run_io.run_dir_lock`): while another
+    process writes it, this raises :class:`~varp_jax.run_io.RunDirBusy` before anything is written.
     """
     if reward_net is not None and cfg.reward_dtype != "float32":
         raise ValueError(f"reward_dtype={cfg.reward_dtype!r} applies to the built-in reward MLP; set the "
@@ -33,7 +37,8 @@ def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> di
     r = resolve(cfg)
     if reward_net is not None:
         r = dataclasses.replace(r, reward=dataclasses.replace(r.reward, net=reward_net))
-    return make_trainer(r, labeller=labeller).run()
+    with run_dir_lock([r.out]):  # RunDirBusy if another process is writing this run directory
+        return make_trainer(r, labeller=labeller).run()
 
 
 def make_trainer(r: Resolved, labeller: Any = None) -> Trainer:
