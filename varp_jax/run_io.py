@@ -68,7 +68,7 @@ def run_dir_lock(dirs: Iterable[str | os.PathLike]) -> Iterator[None]:
         for d in dirs:
             d = Path(d)
             d.mkdir(parents=True, exist_ok=True)
-            f = open(d / ".lock", "a+")  # noqa: SIM115 - held open for the block
+            f = open(d / ".lock", "a+")  # held open (and locked) until the block ends
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
