@@ -112,7 +112,10 @@ def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
     from varp_jax.train import MultiSeedTrainer
 
     if r.backend == "mjx":
-        where = ("in dm_control on the host" + (", beside the device loop" if cfg.async_eval else "")
+        from varp_jax.train import eval_workers
+
+        where = (f"in dm_control on the host ({eval_workers(r)} worker processes"
+                 + (", beside the device loop)" if cfg.async_eval else ")")
                  if cfg.mjx_eval == "host" else "in MJX on the device")
         print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}; "
               f"evaluations {where}")

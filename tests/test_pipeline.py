@@ -665,3 +665,20 @@ def test_pool_workers_default_and_flag(tmp_path: Path, monkeypatch) -> None:
     assert pool_workers(r, 16) == 8 and pool_workers(r, 5) == 5
     with pytest.raises(SystemExit, match="num-workers must be >= 1"):
         run_cli.check(small_cfg(tmp_path / "c", "pebble", num_workers=0))
+
+
+def test_eval_workers_default_and_flag(tmp_path: Path, monkeypatch) -> None:
+    from varp_jax.train import eval_workers, resolve
+
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert eval_workers(resolve(RunConfig(task="walker", method="sac"))) == 10  # one per episode
+    assert eval_workers(resolve(RunConfig(task="walker", method="sac", eval_episodes=32))) == 15  # cores - 1
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert eval_workers(resolve(RunConfig(task="walker", method="sac"))) == 4  # at least 4, as before
+    assert eval_workers(resolve(RunConfig(task="walker", method="sac", eval_episodes=3))) == 3
+    monkeypatch.setattr("os.cpu_count", lambda: None)
+    assert eval_workers(resolve(RunConfig(task="walker", method="sac"))) == 4
+    r = resolve(RunConfig(task="walker", method="sac", eval_workers=6, eval_episodes=4))
+    assert eval_workers(r) == 4  # never more workers than episodes
+    with pytest.raises(SystemExit, match="eval-workers must be >= 1"):
+        run_cli.check(small_cfg(tmp_path / "c", "pebble", eval_workers=0))

@@ -93,6 +93,9 @@ class RunConfig:
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10
     """Episodes per evaluation."""
+    eval_workers: int | None = None
+    """Worker processes of the evaluation pool. None: one per evaluation episode, at most the
+    machine's CPU cores less one (the one that runs the policy between pool steps), at least 4."""
     checkpoint_every: int | None = None
     """Steps between checkpoints. None: preset."""
     log_every: int = 5000

@@ -142,6 +142,8 @@ def resolve(cfg: RunConfig) -> Resolved:
         raise ValueError(f"--utd must be > 0, got {utd}")
     if cfg.num_workers is not None and cfg.num_workers < 1:
         raise ValueError(f"--num-workers must be >= 1, got {cfg.num_workers}")
+    if cfg.eval_workers is not None and cfg.eval_workers < 1:
+        raise ValueError(f"--eval-workers must be >= 1, got {cfg.eval_workers}")
     host_actor = (jax.default_backend() != "cpu") if cfg.host_actor is None else cfg.host_actor
     if cfg.backend == "mjx":
         host_actor = False  # the MJX loop acts inside its own device call
@@ -488,7 +490,7 @@ class Trainer:
         if self._eval_pool is None:  # one pool for the whole run; seeds differ from training's
             n = self.r.run.eval_episodes
             self._eval_pool = EnvPool(self.r.task, n, seed=self.r.run.seed * 10_000 + 5_000, keep_obs=False,
-                                      num_workers=min(n, 4))
+                                      num_workers=eval_workers(self.r))
             if self._eval_snaps is not None:  # resumed: the evaluation episodes as the checkpoint left them
                 self._eval_obs = self._eval_pool.restore(self._eval_snaps)
                 self._eval_snaps = None
@@ -698,6 +700,19 @@ def pool_workers(r: Resolved, total_envs: int) -> int:
     if r.run.num_workers is not None:
         return min(r.run.num_workers, total_envs)
     return max(1, min(total_envs, os.cpu_count() or 1))
+
+
+def eval_workers(r: Resolved) -> int:
+    """``--eval-workers``, else one worker per evaluation episode, up to the CPU cores less one (the
+    one that runs the policy between pool steps) but never fewer than 4 (the fixed count before 12-18).
+    An evaluation is ``max_episode_steps`` pool steps, each a policy call then every env's step, so on
+    many cores one env per worker is fastest; on 2 cores the count barely matters in the foreground,
+    and with --async-eval 4 workers take a larger share of the CPU from the training pool than 1 does
+    (soccer, --small, 6k steps: evaluation waits 7.1 s with 4, 20.0 s with 1)."""
+    n = r.run.eval_episodes
+    if r.run.eval_workers is not None:
+        return min(r.run.eval_workers, n)
+    return max(1, min(n, max(4, (os.cpu_count() or 1) - 1)))
 
 
 def _make_pool(rs: list[Resolved]) -> EnvPool:
