@@ -114,8 +114,8 @@ def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
     if r.backend == "mjx":
         from varp_jax.train import eval_workers
 
-        where = (f"in dm_control on the host ({eval_workers(r)} worker processes"
-                 + (", beside the device loop)" if cfg.async_eval else ")")
+        beside = ", beside the device loop" if cfg.async_eval else ""
+        where = (f"in dm_control on the host ({eval_workers(r)} worker processes{beside})"
                  if cfg.mjx_eval == "host" else "in MJX on the device")
         print(f"backend: MJX, {r.num_envs} environments on {jax_device()}, utd {r.utd:g}; "
               f"evaluations {where}")
