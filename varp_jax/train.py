@@ -706,10 +706,9 @@ def eval_workers(r: Resolved) -> int:
     """``--eval-workers``, else one worker per evaluation episode, up to the CPU cores less one (the
     one that runs the policy between pool steps) but never fewer than 4 (the fixed count before 12-18).
     An evaluation is ``max_episode_steps`` pool steps, each a policy call then every env's step, so on
-    many cores one env per worker is fastest. On 2 cores fewer workers were as fast or faster in the
-    foreground (walker 4.3 s with 1, 5.7-6.5 s with 4; soccer 35.1 / 32.9 s of evaluating, within
-    noise), but with --async-eval 4 workers take a larger share of the CPU from the training pool
-    than 1 does (soccer, --small, 6k steps: evaluation waits 7.1 s with 4, 20.0 s with 1)."""
+    many cores one env per worker is fastest. The floor of 4: on few cores, with --async-eval, more
+    workers take a larger share of the CPU from the training pool (the 2-core timings are in the
+    README's pipeline section)."""
     n = r.run.eval_episodes
     if r.run.eval_workers is not None:
         return min(r.run.eval_workers, n)
