@@ -5,7 +5,9 @@ jitted collect-and-learn chunk (policy, MJX step, reward prediction, ring insert
 for the GPU machine). Rows: ``env`` = ``lax.scan`` of ``task.step`` with random actions;
 ``loop`` = :func:`varp_jax.mjx.loop.run_chunks` with the DMC SAC preset at the MJX ``utd`` (1/16),
 learned-reward prediction on. Compile time is reported separately and excluded from the rates.
-Writes ``runs/benchmarks/bench_mjx.json``. Never asserts a time.
+The constraint solver runs a run's iterations (``--solver NEWTON/LINESEARCH``, default a run's
+10/8); before 12-19 this benchmark ran 4/8, which the README's 12-17 MJX table used, and runs ran
+10/20. Writes ``runs/benchmarks/bench_mjx.json``. Never asserts a time.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from jax.tree_util import Partial
 from benchmarks.common import exclusive, print_table, write_json
 from varp_jax import reward_model as rm
 from varp_jax import sac
+from varp_jax.config import RunConfig
 from varp_jax.mjx.envs import make_mjx_task
 from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
@@ -47,6 +50,7 @@ def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
     return {
         "task": task.name,
         "what": "env",
+        "solver": f"{task.mj_model.opt.iterations}/{task.mj_model.opt.ls_iterations}",
         "num_envs": b,
         "steps": steps * b,
         "compile_s": compile_s,
@@ -76,6 +80,7 @@ def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) 
     return {
         "task": task.name,
         "what": "loop",
+        "solver": f"{task.mj_model.opt.iterations}/{task.mj_model.opt.ls_iterations}",
         "num_envs": b,
         "steps": steps,
         "sac_updates": chunks * n_upd,
@@ -95,12 +100,21 @@ def main() -> None:
                    help="a lock file shared by benchmarks started side by side: they compile in "
                         "parallel and time one at a time")
     p.add_argument("--name", default="bench_mjx", help="JSON file name under runs/benchmarks/")
+    p.add_argument("--solver", nargs="*",
+                   default=[f"{RunConfig.mjx_solver_iterations}/{RunConfig.mjx_ls_iterations}"],
+                   help="NEWTON/LINESEARCH: the constraint solver's iterations, at most; several "
+                        "give rows each (default: a run's)")
     args = p.parse_args()
     envs = args.envs or ([1024, 4096] if args.full else [8, 32])
     steps = 200 if args.full else 20
     rows = []
-    for name in args.tasks:
-        task = make_mjx_task(name)
+    try:
+        solvers = [tuple(int(x) for x in v.split("/")) for v in args.solver]
+        assert all(len(t) == 2 for t in solvers)
+    except (ValueError, AssertionError):
+        p.error(f"--solver takes NEWTON/LINESEARCH pairs such as 10/8, not {args.solver}")
+    for name, (it, ls) in ((n, v) for n in args.tasks for v in solvers):
+        task = make_mjx_task(name, solver_iterations=it, ls_iterations=ls)
         for b in envs:
             rows.append(bench_env(task, b, steps, lock=args.lock))
             print_table(rows[-1:])

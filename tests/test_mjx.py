@@ -118,6 +118,19 @@ def test_time_limit_resets_the_batch():
     assert not np.allclose(np.asarray(st.obs), np.asarray(out.next_obs))  # next_obs is the last state
 
 
+def test_task_defaults_are_a_runs_solver_settings():
+    """A bare task (what bench_mjx and library users build) steps the physics a run steps: before
+    12-19 its defaults were 4 Newton / 8 line-search iterations, a run's 10 / 20."""
+    from varp_jax.mjx.envs import LS_ITERATIONS, SOLVER_ITERATIONS
+
+    cfg = RunConfig()
+    assert (cfg.mjx_solver_iterations, cfg.mjx_ls_iterations) == (SOLVER_ITERATIONS, LS_ITERATIONS)
+    opt = make_mjx_task("walker").mj_model.opt
+    assert (opt.iterations, opt.ls_iterations) == (SOLVER_ITERATIONS, LS_ITERATIONS) == (10, 8)
+    with pytest.raises(ValueError, match="at least 1"):
+        make_mjx_task("walker", ls_iterations=0)
+
+
 def test_unknown_task_is_refused():
     with pytest.raises(ValueError, match="MJX backend has"):
         make_mjx_task("hopper-hop")

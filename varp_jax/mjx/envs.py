@@ -184,11 +184,28 @@ class MJXTask:
         return data.xpos[:, self.torso]
 
 
+SOLVER_ITERATIONS = 10
+"""Newton iterations of the constraint solver, at most (``RunConfig.mjx_solver_iterations``, what a
+run uses; a test keeps the two equal). Fewer make walker's contact states drift from dm_control's."""
+LS_ITERATIONS = 8
+"""Line-search iterations per Newton step, at most (``RunConfig.mjx_ls_iterations``)."""
+
+
 @functools.cache
 def make_mjx_task(
-    name: str, action_repeat: int = 1, solver_iterations: int = 4, ls_iterations: int = 8
+    name: str,
+    action_repeat: int = 1,
+    solver_iterations: int = SOLVER_ITERATIONS,
+    ls_iterations: int = LS_ITERATIONS,
 ) -> MJXTask:
-    """``walker-walk`` or ``cheetah-run`` (aliases ``walker``, ``cheetah``) in MJX."""
+    """``walker-walk`` or ``cheetah-run`` (aliases ``walker``, ``cheetah``) in MJX.
+
+    The solver defaults are a run's (``--mjx-solver-iterations`` 10, ``--mjx-ls-iterations`` 8), so
+    a benchmark or a test of the bare task measures the physics a run steps."""
+    if solver_iterations < 1 or ls_iterations < 1:
+        raise ValueError(
+            f"solver and line-search iterations must be at least 1 (got {solver_iterations}, {ls_iterations})"
+        )
     from varp_jax.envs.registry import canonical_name
 
     full = canonical_name(name)

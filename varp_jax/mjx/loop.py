@@ -321,7 +321,7 @@ class MJXTrainer(Trainer):
         self.task = make_mjx_task(
             r.task,
             solver_iterations=r.run.mjx_solver_iterations,
-            ls_iterations=max(8, 2 * r.run.mjx_solver_iterations),
+            ls_iterations=r.run.mjx_ls_iterations,
         )
         T = self.task.max_episode_steps
         self.k_steps = math.gcd(max(1, r.run.update_every), T)
