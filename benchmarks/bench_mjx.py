@@ -28,7 +28,10 @@ from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
 
 
-def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
+def random_roll(task, b: int, steps: int):
+    """A jitted ``(state, key) -> (state, mean rewards)``: ``steps`` batched control steps of ``b``
+    environments with uniform random actions (also used by ``scripts/mjx_solver_diag.py``)."""
+
     @jax.jit
     def roll(state, key):
         def body(s, k):
@@ -39,6 +42,11 @@ def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
+    return roll
+
+
+def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
+    roll = random_roll(task, b, steps)
     state = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), b)
     t0 = time.perf_counter()
     state, r = jax.block_until_ready(roll(state, jax.random.key(1)))

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.bench_mjx import random_roll
 from varp_jax.envs.dmc_env import DMCEnv
 from varp_jax.mjx.envs import make_mjx_task, set_state
 
@@ -58,16 +59,7 @@ def _rollout(task, qpos, qvel, acts):
 
 
 def _physics_seconds(task, b: int) -> float:
-    @jax.jit
-    def roll(state, key):
-        def body(s, k):
-            k1, k2 = jax.random.split(k)
-            a = jax.random.uniform(k1, (b, task.act_dim), minval=-1, maxval=1)
-            s, out = task.step(s, a, k2)
-            return s, out.reward.mean()
-
-        return jax.lax.scan(body, state, jax.random.split(key, 20))
-
+    roll = random_roll(task, b, 20)
     st = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), b)
     st, _ = jax.block_until_ready(roll(st, jax.random.key(1)))
     times = []
@@ -91,7 +83,7 @@ def main() -> None:
     qh, vh, ah, oh, _ = _dm_states(32, args.horizon, seed=11)
     n_in = sum(c > 0 for c in ncon)
     print(f"{args.states} one-step states: {n_in} in contact (at most {max(ncon)} contacts)")
-    marks = sorted({0, 4, 9, args.horizon - 1})
+    marks = sorted({m for m in (0, 4, 9) if m < args.horizon} | {args.horizon - 1})
     rows = []
     for it, ls in pairs:
         task = make_mjx_task("walker", solver_iterations=it, ls_iterations=ls)

@@ -126,7 +126,7 @@ class RunConfig:
     1e-8 tolerance; 10 matches it to 1e-5 on one step, see tests/test_mjx.py)."""
     mjx_ls_iterations: int = 8
     """MJX backend: at most this many line-search iterations per Newton step (20 before 12-19: as
-    close to dm_control over 20 control steps and 2.4x the physics time on the CPU; the MJX section)."""
+    close to dm_control over 20 control steps and 2.2x the physics time on the CPU; the MJX section)."""
     mjx_eval: Literal["host", "device"] = "host"
     """MJX backend: where evaluations run. host: in dm_control on the CPU (the CPU backend's evaluation
     pool and a host copy of the policy: the reference simulator, the CPU backend's own numbers, and
