@@ -28,6 +28,19 @@ from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
 
 
+def parse_solver(v: str) -> tuple[int, int]:
+    """``NEWTON/LINESEARCH`` (e.g. ``10/8``) as two ints: the ``type`` of a ``--solver`` option."""
+    parts = v.split("/")
+    if len(parts) != 2 or not all(x.strip().isdigit() for x in parts):
+        raise argparse.ArgumentTypeError(f"a NEWTON/LINESEARCH pair such as 10/8, not {v!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def solver_of(task) -> str:
+    """The task's solver caps as ``NEWTON/LINESEARCH`` (a row's ``solver`` field)."""
+    return f"{task.mj_model.opt.iterations}/{task.mj_model.opt.ls_iterations}"
+
+
 def random_roll(task, b: int, steps: int):
     """A jitted ``(state, key) -> (state, mean rewards)``: ``steps`` batched control steps of ``b``
     environments with uniform random actions (also used by ``scripts/mjx_solver_diag.py``)."""
@@ -58,7 +71,7 @@ def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
     return {
         "task": task.name,
         "what": "env",
-        "solver": f"{task.mj_model.opt.iterations}/{task.mj_model.opt.ls_iterations}",
+        "solver": solver_of(task),
         "num_envs": b,
         "steps": steps * b,
         "compile_s": compile_s,
@@ -88,7 +101,7 @@ def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) 
     return {
         "task": task.name,
         "what": "loop",
-        "solver": f"{task.mj_model.opt.iterations}/{task.mj_model.opt.ls_iterations}",
+        "solver": solver_of(task),
         "num_envs": b,
         "steps": steps,
         "sac_updates": chunks * n_upd,
@@ -108,20 +121,15 @@ def main() -> None:
                    help="a lock file shared by benchmarks started side by side: they compile in "
                         "parallel and time one at a time")
     p.add_argument("--name", default="bench_mjx", help="JSON file name under runs/benchmarks/")
-    p.add_argument("--solver", nargs="*",
-                   default=[f"{RunConfig.mjx_solver_iterations}/{RunConfig.mjx_ls_iterations}"],
+    p.add_argument("--solver", nargs="*", type=parse_solver,
+                   default=[(RunConfig.mjx_solver_iterations, RunConfig.mjx_ls_iterations)],
                    help="NEWTON/LINESEARCH: the constraint solver's iterations, at most; several "
                         "give rows each (default: a run's)")
     args = p.parse_args()
     envs = args.envs or ([1024, 4096] if args.full else [8, 32])
     steps = 200 if args.full else 20
     rows = []
-    try:
-        solvers = [tuple(int(x) for x in v.split("/")) for v in args.solver]
-        assert all(len(t) == 2 for t in solvers)
-    except (ValueError, AssertionError):
-        p.error(f"--solver takes NEWTON/LINESEARCH pairs such as 10/8, not {args.solver}")
-    for name, (it, ls) in ((n, v) for n in args.tasks for v in solvers):
+    for name, (it, ls) in ((n, v) for n in args.tasks for v in args.solver):
         task = make_mjx_task(name, solver_iterations=it, ls_iterations=ls)
         for b in envs:
             rows.append(bench_env(task, b, steps, lock=args.lock))

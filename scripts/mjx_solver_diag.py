@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.bench_mjx import random_roll
+from benchmarks.bench_mjx import parse_solver, random_roll
 from varp_jax.envs.dmc_env import DMCEnv
 from varp_jax.mjx.envs import make_mjx_task, set_state
 
@@ -72,20 +72,20 @@ def _physics_seconds(task, b: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--solver", nargs="*", default=["1/1", "4/8", "6/12", "10/8", "10/20"],
+    p.add_argument("--solver", nargs="*", type=parse_solver,
+                   default=[(1, 1), (4, 8), (6, 12), (10, 8), (10, 20)],
                    help="NEWTON/LINESEARCH pairs; the last is the reference for the time ratio")
     p.add_argument("--states", type=int, default=48)
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--envs", type=int, default=64)
     args = p.parse_args()
-    pairs = [tuple(int(x) for x in v.split("/")) for v in args.solver]
     q1, v1, a1, o1, ncon = _dm_states(args.states, 1, seed=7)
     qh, vh, ah, oh, _ = _dm_states(32, args.horizon, seed=11)
     n_in = sum(c > 0 for c in ncon)
     print(f"{args.states} one-step states: {n_in} in contact (at most {max(ncon)} contacts)")
     marks = sorted({m for m in (0, 4, 9) if m < args.horizon} | {args.horizon - 1})
     rows = []
-    for it, ls in pairs:
+    for it, ls in args.solver:
         task = make_mjx_task("walker", solver_iterations=it, ls_iterations=ls)
         e1 = np.abs(_rollout(task, q1, v1, a1)[:, 0] - o1[:, 0]).max(1)
         eh = np.abs(_rollout(task, qh, vh, ah) - oh).max(2)
@@ -95,7 +95,7 @@ def main() -> None:
         print(f"{it}/{ls}: one step: max error {e1.max():.1e}, above 1e-3 {bad}/{len(e1)}; "
               f"{args.horizon} steps: median error after " + "/".join(str(m + 1) for m in marks) + " "
               + " ".join(f"{np.median(eh[:, m]):.1e}" for m in marks)
-              + f", above 1e-2 (or NaN) at the end {int((~(eh[:, -1] <= 1e-2)).sum())}/32; "
+              + f", above 1e-2 (or NaN) at the end {int((~(eh[:, -1] <= 1e-2)).sum())}/{len(eh)}; "
               f"physics {sec:.3f} s per 20 control steps of {args.envs} envs", flush=True)
     ref = rows[-1][2]
     print("physics time relative to " + f"{rows[-1][0]}/{rows[-1][1]}: "

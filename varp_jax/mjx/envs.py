@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from varp_jax.config import RunConfig
 from varp_jax.presets import MJX_TASKS
 
 
@@ -184,11 +185,11 @@ class MJXTask:
         return data.xpos[:, self.torso]
 
 
-SOLVER_ITERATIONS = 10
-"""Newton iterations of the constraint solver, at most (``RunConfig.mjx_solver_iterations``, what a
-run uses; a test keeps the two equal). Fewer make walker's contact states drift from dm_control's."""
-LS_ITERATIONS = 8
-"""Line-search iterations per Newton step, at most (``RunConfig.mjx_ls_iterations``)."""
+SOLVER_ITERATIONS = RunConfig.mjx_solver_iterations
+"""Newton iterations of the constraint solver, at most: a run's default (10). Fewer make walker's
+contact states drift from dm_control's."""
+LS_ITERATIONS = RunConfig.mjx_ls_iterations
+"""Line-search iterations per Newton step, at most: a run's default (8)."""
 
 
 @functools.cache
