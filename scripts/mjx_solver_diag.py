@@ -24,26 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.bench_mjx import parse_solver, random_roll
-from varp_jax.envs.dmc_env import DMCEnv
-from varp_jax.mjx.envs import make_mjx_task, set_state
-
-
-def _dm_states(n: int, horizon: int, seed: int):
-    cpu = DMCEnv("walker", "walk")
-    rng = np.random.default_rng(seed)
-    qpos, qvel, acts, obs, ncon = [], [], [], [], []
-    for ep in range(n):
-        cpu.reset(seed=1000 * seed + ep)
-        for _ in range(int(rng.integers(0, 400))):
-            cpu.step(rng.uniform(-1, 1, cpu.act_dim))
-        ph = cpu._env.physics
-        qpos.append(ph.data.qpos.copy())
-        qvel.append(ph.data.qvel.copy())
-        ncon.append(int(ph.data.ncon))
-        a = rng.uniform(-1, 1, (horizon, cpu.act_dim))
-        acts.append(a)
-        obs.append([cpu.step(x)[0] for x in a])
-    return np.asarray(qpos), np.asarray(qvel), np.asarray(acts), np.asarray(obs), ncon
+from varp_jax.mjx.envs import dm_control_states, make_mjx_task, set_state
 
 
 def _rollout(task, qpos, qvel, acts):
@@ -79,8 +60,10 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--envs", type=int, default=64)
     args = p.parse_args()
-    q1, v1, a1, o1, ncon = _dm_states(args.states, 1, seed=7)
-    qh, vh, ah, oh, _ = _dm_states(32, args.horizon, seed=11)
+    one = dm_control_states("walker", "walk", args.states, max_warmup=400, seed=7)
+    hor = dm_control_states("walker", "walk", 32, args.horizon, max_warmup=400, seed=11)
+    q1, v1, a1, o1, ncon = one.qpos, one.qvel, one.acts, one.next_obs, one.ncon
+    qh, vh, ah, oh = hor.qpos, hor.qvel, hor.acts, hor.next_obs
     n_in = sum(c > 0 for c in ncon)
     print(f"{args.states} one-step states: {n_in} in contact (at most {max(ncon)} contacts)")
     marks = sorted({m for m in (0, 4, 9) if m < args.horizon} | {args.horizon - 1})

@@ -21,32 +21,17 @@ import pytest
 
 from experiments import run as run_cli
 from varp_jax.config import RunConfig
-from varp_jax.envs.dmc_env import DMCEnv
 from varp_jax.mjx import loop as mjx_loop
-from varp_jax.mjx.envs import make_mjx_task, set_state
+from varp_jax.mjx.envs import dm_control_states, make_mjx_task, set_state
 
 OBS_TOL = 1e-3  # float32 MJX vs float64 MuJoCo after one control step (measured: ~1.2e-5)
 REWARD_TOL = 1e-4
 
 
-def _cpu_states(domain: str, task: str, n: int, seed: int = 0):
-    cpu = DMCEnv(domain, task)
-    rng = np.random.default_rng(seed)
-    qpos, qvel, obs, acts, next_obs, rewards = [], [], [], [], [], []
-    for ep in range(n):
-        o = cpu.reset(seed=ep)
-        for _ in range(int(rng.integers(0, 80))):
-            o, *_ = cpu.step(rng.uniform(-1, 1, cpu.act_dim))
-        ph = cpu._env.physics
-        qpos.append(ph.data.qpos.copy())
-        qvel.append(ph.data.qvel.copy())
-        obs.append(o)
-        a = rng.uniform(-1, 1, cpu.act_dim)
-        acts.append(a)
-        o2, r, *_ = cpu.step(a)
-        next_obs.append(o2)
-        rewards.append(r)
-    return tuple(np.asarray(x) for x in (qpos, qvel, obs, acts, next_obs, rewards))
+def _cpu_states(domain: str, task: str, n: int):
+    """One control step from ``n`` dm_control states (0-79 random actions from a reset, seed 0)."""
+    s = dm_control_states(domain, task, n)
+    return s.qpos, s.qvel, s.obs, s.acts[:, 0], s.next_obs[:, 0], s.rewards[:, 0]
 
 
 @pytest.mark.parametrize("name", ["walker", "cheetah"])

@@ -251,3 +251,43 @@ def set_state(task: MJXTask, qpos: Any, qvel: Any, **fields: Any) -> EnvState:
 
     data = jax.vmap(one)(qpos, qvel, fields)
     return EnvState(data, jax.vmap(task.observe)(data), jnp.zeros((), jnp.int32))
+
+
+class DMStates(NamedTuple):
+    """States reached in dm_control and what dm_control does from them (:func:`dm_control_states`)."""
+
+    qpos: np.ndarray  # [n, nq]
+    qvel: np.ndarray  # [n, nv]
+    obs: np.ndarray  # [n, obs_dim]: the observation at (qpos, qvel)
+    acts: np.ndarray  # [n, horizon, act_dim]
+    next_obs: np.ndarray  # [n, horizon, obs_dim]: after each of the actions, in dm_control
+    rewards: np.ndarray  # [n, horizon]
+    ncon: np.ndarray  # [n]: contacts at (qpos, qvel)
+
+
+def dm_control_states(domain: str, task: str, n: int, horizon: int = 1, max_warmup: int = 80,
+                      seed: int = 0) -> DMStates:
+    """``n`` states of the CPU backend (dm_control) to check the MJX task against: each from a reset
+    (seed ``1000 * seed + i``) and 0 to ``max_warmup - 1`` uniform random actions, then ``horizon``
+    more random actions and dm_control's observations and rewards after them. For tests and
+    ``scripts/mjx_solver_diag.py``; with :func:`set_state` the MJX task starts from the same states."""
+    from varp_jax.envs.dmc_env import DMCEnv
+
+    cpu = DMCEnv(domain, task)
+    rng = np.random.default_rng(seed)
+    cols: dict[str, list] = {f: [] for f in DMStates._fields}
+    for ep in range(n):
+        o = cpu.reset(seed=1000 * seed + ep)
+        for _ in range(int(rng.integers(0, max_warmup))):
+            o, *_ = cpu.step(rng.uniform(-1, 1, cpu.act_dim))
+        d = cpu.mj_data
+        cols["qpos"].append(d.qpos.copy())
+        cols["qvel"].append(d.qvel.copy())
+        cols["ncon"].append(int(d.ncon))
+        cols["obs"].append(o)
+        a = rng.uniform(-1, 1, (horizon, cpu.act_dim))
+        steps = [cpu.step(x)[:2] for x in a]
+        cols["acts"].append(a)
+        cols["next_obs"].append([s[0] for s in steps])
+        cols["rewards"].append([s[1] for s in steps])
+    return DMStates(**{f: np.asarray(v) for f, v in cols.items()})
