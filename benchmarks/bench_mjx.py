@@ -13,6 +13,7 @@ The constraint solver runs a run's iterations (``--solver NEWTON/LINESEARCH``, d
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import jax
@@ -129,7 +130,7 @@ def main() -> None:
     envs = args.envs or ([1024, 4096] if args.full else [8, 32])
     steps = 200 if args.full else 20
     rows = []
-    for name, (it, ls) in ((n, v) for n in args.tasks for v in args.solver):
+    for name, (it, ls) in itertools.product(args.tasks, args.solver):
         task = make_mjx_task(name, solver_iterations=it, ls_iterations=ls)
         for b in envs:
             rows.append(bench_env(task, b, steps, lock=args.lock))
