@@ -115,14 +115,14 @@ def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--full", action="store_true", help="1024 and 4096 environments (GPU sizes)")
-    p.add_argument("--tasks", nargs="*", default=["walker", "cheetah"])
+    p.add_argument("--tasks", nargs="+", default=["walker", "cheetah"])
     p.add_argument("--envs", type=int, nargs="*", default=None)
     p.add_argument("--no-loop", action="store_true", help="environment steps only")
     p.add_argument("--lock", default=None,
                    help="a lock file shared by benchmarks started side by side: they compile in "
                         "parallel and time one at a time")
     p.add_argument("--name", default="bench_mjx", help="JSON file name under runs/benchmarks/")
-    p.add_argument("--solver", nargs="*", type=parse_solver,
+    p.add_argument("--solver", nargs="+", type=parse_solver,
                    default=[(RunConfig.mjx_solver_iterations, RunConfig.mjx_ls_iterations)],
                    help="NEWTON/LINESEARCH: the constraint solver's iterations, at most; several "
                         "give rows each (default: a run's)")

@@ -53,7 +53,7 @@ def _physics_seconds(task, b: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--solver", nargs="*", type=parse_solver,
+    p.add_argument("--solver", nargs="+", type=parse_solver,
                    default=[(1, 1), (4, 8), (6, 12), (10, 8), (10, 20)],
                    help="NEWTON/LINESEARCH pairs; the last is the reference for the time ratio")
     p.add_argument("--states", type=int, default=48)
