@@ -105,11 +105,10 @@ def test_time_limit_resets_the_batch():
 
 def test_task_defaults_are_a_runs_solver_settings():
     """A bare task (what bench_mjx and library users build) steps the physics a run steps: before
-    12-19 its defaults were 4 Newton / 8 line-search iterations, a run's 10 / 20."""
+    12-19 its defaults were 4 Newton / 8 line-search iterations, a run's 10 / 20. (The constants are
+    derived from RunConfig's fields, so the comparison that can fail is the built model's ``opt``.)"""
     from varp_jax.mjx.envs import LS_ITERATIONS, SOLVER_ITERATIONS
 
-    cfg = RunConfig()
-    assert (cfg.mjx_solver_iterations, cfg.mjx_ls_iterations) == (SOLVER_ITERATIONS, LS_ITERATIONS)
     opt = make_mjx_task("walker").mj_model.opt
     assert (opt.iterations, opt.ls_iterations) == (SOLVER_ITERATIONS, LS_ITERATIONS) == (10, 8)
     with pytest.raises(ValueError, match="at least 1"):
