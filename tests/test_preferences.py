@@ -152,13 +152,14 @@ def test_sample_pairs_never_pairs_an_episode_with_itself():
 
 def _check_device(buf):
     """The device copy equals the host: the pairs (gathered from the table) and the table rows in
-    use, each padded to a power of two (padding pairs have weight 0)."""
+    use, each padded to a power of two and to the floor (padding pairs have weight 0)."""
     import jax.numpy as jnp
 
     dev, n = buf.device_arrays()
     host = buf.arrays()
-    assert n == len(buf) and dev.label.shape[0] == 1 << (n - 1).bit_length()
-    assert dev.obs.shape[0] == 1 << (buf.n_rows - 1).bit_length()
+    floor = min(buf.capacity, buf.pad_floor)
+    assert n == len(buf) and dev.label.shape[0] == 1 << (max(n, floor) - 1).bit_length()
+    assert dev.obs.shape[0] == 1 << (max(buf.n_rows, floor) - 1).bit_length()
     for got, want in zip(dev.pairs(jnp.arange(n)), host, strict=True):
         np.testing.assert_array_equal(np.asarray(got), want)
     assert not np.any(np.asarray(dev.weight)[n:])
@@ -176,7 +177,7 @@ def test_device_arrays_track_the_host_ring_incrementally():
 
     from varp_jax import reward_model as rm
 
-    buf = PreferenceBuffer(6)
+    buf = PreferenceBuffer(6, pad_floor=1)  # no floor: the copy grows with the pairs
     with pytest.raises(ValueError, match="empty"):
         buf.device_arrays()
     rng = np.random.default_rng(3)
@@ -292,3 +293,29 @@ def test_state_dict_of_a_partly_filled_ring_loads_at_full_capacity():
     assert other.pairs["label"].shape[0] == 8 and len(other) == 3
     other.add(*_pairs(6, seed=2), np.ones(6))  # wraps inside the restored capacity
     assert len(other) == 8 and other.index == 1
+
+
+def test_device_copy_floor_keeps_one_shape_so_training_compiles_once():
+    """With the floor (walker's budget: 1,000 labels, 100 a session) every session hands
+    ``reward_model.train`` the same shapes, so it compiles once; without it, once per power of two."""
+    import jax
+
+    from varp_jax import reward_model as rm
+
+    cfg = rm.RewardConfig(hidden=(4,), batch_size=16, ensemble_size=2)
+    state = rm.init(jax.random.key(0), 3, 2, cfg)
+    compiles = {}
+    for floor in (1024, 1):
+        buf, before = PreferenceBuffer(1000, pad_floor=floor), rm._train._cache_size()
+        for session in range(5):  # 20, 40, .., 100 pairs: 32, 64, 128 without the floor
+            buf.add(*_pairs(20, seed=session), np.ones(20, np.float32))
+            dev, n = _check_device(buf)
+            rm.train(state, dev, None, jax.random.key(session), cfg, epochs=1, n_valid=n)
+        compiles[floor] = rm._train._cache_size() - before
+        assert buf.device_sizes() == ((1024, 1024) if floor == 1024 else (128, 256))  # 200 rows
+    assert compiles == {1024: 1, 1: 3}
+    with pytest.raises(ValueError, match="pad_floor"):
+        PreferenceBuffer(4, pad_floor=0)
+    restored = PreferenceBuffer(1000, pad_floor=512)
+    restored.load_state_dict(buf.state_dict())
+    assert restored.pad_floor == 512 and restored.device_sizes() == (512, 512)

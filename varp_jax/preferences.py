@@ -20,6 +20,11 @@ from varp_jax.reward_model import PrefBatch, PrefTable, Segments, pad_size
 
 _SEG_KEYS = ("obs", "act", "mask")
 _PAIR_KEYS = ("seg_a", "seg_b", "label", "true_return_a", "true_return_b")
+DEVICE_PAD_FLOOR = 1024
+"""The fewest pairs (and table rows) the device copy is padded to (at most the capacity): below it
+every session would train on a new shape, and each new shape compiles the reward-model training
+again (3-4 s on the CPU, about 3 s on the H200; 12-20). With 1,000 labels (walker's budget) that was
+four compilations, now one."""
 
 
 @partial(jax.jit, static_argnums=0)
@@ -40,10 +45,14 @@ class PreferenceBuffer:
 
     :meth:`arrays` gives the pairs as a :class:`PrefBatch` (both segments copied per pair);
     :meth:`device_arrays` keeps the table and the pairs on the accelerator for ``reward_model.train``
-    and uploads only the rows written since the last call."""
+    and uploads only the rows written since the last call; ``pad_floor`` (default
+    :data:`DEVICE_PAD_FLOOR`) is the fewest pairs and rows that copy holds."""
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, pad_floor: int = DEVICE_PAD_FLOOR):
         self.capacity = int(capacity)
+        if pad_floor < 1:
+            raise ValueError(f"pad_floor must be >= 1, got {pad_floor}")
+        self.pad_floor = int(pad_floor)
         self.pairs: dict[str, np.ndarray] = {}  # [capacity] per key of _PAIR_KEYS
         self.segments: dict[str, np.ndarray] = {}  # [rows, T, ...] per key of _SEG_KEYS
         self.labeller: np.ndarray = np.empty(self.capacity, dtype=object)
@@ -53,7 +62,7 @@ class PreferenceBuffer:
         self._row_of: dict = {}  # key -> row
         self._free: list[int] = []  # rows no pair holds, below n_rows
         self.n_rows = 0  # rows ever used (the table's high-water mark)
-        self._dev: PrefTable | None = None  # pairs [pow2 >= len], segments [pow2 >= n_rows] on the device
+        self._dev: PrefTable | None = None  # pairs and segments on the device, sized by device_sizes()
         self._dirty_pairs: list[int] = []  # ring slots written since the device copy was last synced
         self._dirty_rows: list[int] = []  # table rows written since then
 
@@ -172,14 +181,15 @@ class PreferenceBuffer:
 
     def device_arrays(self) -> tuple[PrefTable, int]:
         """``(table, n)``: the stored pairs and the segment table on the device, each padded to a
-        power of two (pairs past ``n`` are padding, weight 0), for ``reward_model.train(...,
-        n_valid=n)``. A part is rebuilt from the host only when it outgrows its power of two
-        (log2(capacity) times in a run); otherwise only the pairs and rows written since the last
-        call are uploaded and scattered into it."""
+        power of two, and to at least :meth:`device_sizes`'s floor (pairs past ``n`` are padding,
+        weight 0), for ``reward_model.train(..., n_valid=n)``. A part is rebuilt from the host only
+        when it outgrows its size (log2(capacity / floor) times in a run, so the training compiles
+        that often); otherwise only the pairs and rows written since the last call are uploaded and
+        scattered into it."""
         n = len(self)
         if n == 0:
             raise ValueError("the preference buffer is empty")
-        p_size, s_size = pad_size(n), pad_size(self.n_rows)
+        p_size, s_size = self.device_sizes()
         dev = self._dev
         if dev is None or dev.obs.shape[0] != s_size:  # none yet, or the table outgrew its power of two
             self._dev = dev = None  # free the old copy before the new one is made
@@ -197,6 +207,12 @@ class PreferenceBuffer:
                 dev = dev._replace(**self._scatter(dev, tuple(cols), self._dirty_pairs, p_size, cols))
         self._dev, self._dirty_pairs, self._dirty_rows = dev, [], []
         return dev, n
+
+    def device_sizes(self) -> tuple[int, int]:
+        """``(pairs, rows)`` the device copy is padded to now: the next power of two of the stored
+        pairs and of the table's rows in use, and at least that of ``min(capacity, pad_floor)``."""
+        floor = min(self.capacity, self.pad_floor)
+        return pad_size(max(len(self), floor)), pad_size(max(self.n_rows, floor))
 
     def _pairs_on_device(self, size: int, n: int) -> dict[str, jax.Array]:
         cols = {k: _padded(size, self.pairs[k][:n]) for k in ("seg_a", "seg_b", "label")}
@@ -231,7 +247,7 @@ class PreferenceBuffer:
                 "labeller": self.labeller.copy()}
 
     def load_state_dict(self, sd: dict) -> None:
-        self.__init__(int(sd["capacity"]))
+        self.__init__(int(sd["capacity"]), self.pad_floor)  # the floor is a setting, not state
         if "data" in sd:  # written before the segment table: one copy of both segments per pair
             d = sd["data"]
             if len(d.get("label", ())):
