@@ -191,7 +191,7 @@ class PreferenceBuffer:
             raise ValueError("the preference buffer is empty")
         p_size, s_size = self.device_sizes()
         dev = self._dev
-        if dev is None or dev.obs.shape[0] != s_size:  # none yet, or the table outgrew its power of two
+        if dev is None or dev.obs.shape[0] != s_size:  # none yet, or the table outgrew its size
             self._dev = dev = None  # free the old copy before the new one is made
             # column by column, padded on the device: no padded copy on the host
             seg = {k: _padded(s_size, self.segments[k][: self.n_rows]) for k in _SEG_KEYS}
