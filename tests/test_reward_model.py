@@ -239,3 +239,13 @@ def test_bfloat16_reward_net_matches_float32_and_trains(tmp_path):
     acc16 = rm.accuracy(s16.params, prefs, net=bf)["ensemble"]
     assert jax.tree.leaves(s16.params)[0].dtype == jnp.float32
     assert acc16 >= acc32 - 0.05 and acc16 > 0.8, (acc16, acc32)
+
+
+def test_init_is_jitted_with_the_op_by_op_parameters():
+    cfg = rm.RewardConfig(hidden=(8, 8), ensemble_size=3)
+    got = rm.init(jax.random.key(2), 5, 2, cfg)
+    want = rm.init.__wrapped__(jax.random.key(2), 5, 2, cfg)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    kernel = next(x for x in jax.tree.leaves(got.params) if x.ndim == 3)  # [members, in, out]
+    assert kernel.shape[0] == 3 and not np.array_equal(np.asarray(kernel[0]), np.asarray(kernel[1]))

@@ -237,3 +237,18 @@ def test_sac_learns_point_mass():
     print(f"random return {random_ret:.1f}, learned return {learned_ret:.1f}, threshold {threshold}")
     assert random_ret < threshold - 10  # the task is not trivially solved by chance
     assert learned_ret > threshold
+
+
+def test_init_is_one_program_with_the_op_by_op_parameters():
+    """``init`` is jitted (one compilation, not one per initialiser op); its parameters are those of
+    the same code run op by op, bit for bit, and a second config is a second program."""
+    cfg = sac.SACConfig(hidden=(16, 16))
+    before = sac.init._cache_size()
+    got = sac.init(jax.random.key(5), 7, 3, cfg)
+    want = sac.init.__wrapped__(jax.random.key(5), 7, 3, cfg)
+    assert jax.tree.structure(got) == jax.tree.structure(want) and got.actor_spec == want.actor_spec
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    sac.init(jax.random.key(6), 7, 3, cfg)
+    sac.init(jax.random.key(6), 7, 3, dataclasses.replace(cfg, hidden=(8,)))
+    assert sac.init._cache_size() - before == 2
