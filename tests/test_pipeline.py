@@ -23,6 +23,7 @@ import pytest
 import tyro
 
 from experiments import run as run_cli
+from varp_jax import run_io
 from varp_jax.config import RunConfig
 from varp_jax.run_io import Checkpointer, NonFiniteError
 
@@ -467,7 +468,8 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     try:
         while time.monotonic() < deadline and proc.poll() is None:
             # past step 1000's evaluation and reward training: plain env steps, between safe points
-            if metrics.exists() and any(r["step"] >= 1100 for r in read_jsonl(metrics)):
+            # the run may be writing a row right now: the tolerant reader skips a torn last line
+            if any(r["step"] >= 1100 for r in run_io.read_jsonl(metrics)):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be interrupted"
