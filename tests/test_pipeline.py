@@ -187,7 +187,7 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     # a second run without --resume is refused; with it, it continues from the checkpoint
     with pytest.raises(SystemExit, match="--resume"):
         run_cli.check(small_cfg(out, "varp", checkpoint_every=500))
-    from varp_jax import run_io, train
+    from varp_jax import train
 
     asked: list[int] = []
     real_make = run_io.make_labeller
