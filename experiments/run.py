@@ -85,7 +85,8 @@ def main(cfg: RunConfig) -> dict | list[dict]:
     else:
         who = f"scripted teacher '{r.labeller}' (ground-truth preferences, no API calls)"
     seeds = ",".join(str(c.seed) for c in cfgs)
-    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}, {r.steps:,} steps, seed {seeds}")
+    term = f" ({r.reward.agent_term} agent term)" if r.lam > 0 else ""
+    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}{term}, {r.steps:,} steps, seed {seeds}")
     print(f"labeller: {who}")
     if r.labeller != "vlm" and cfg.method in ("varp", "rlvlmf", "vlm-score"):
         print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "

@@ -30,6 +30,11 @@ class RunConfig:
     myopic: B-Pref's noisy teachers; vlm: the vision-language model."""
     lam: float | None = None
     """Weight of the agent term L_agent (0 = PEBBLE / RL-VLM-F). None: the method's preset."""
+    agent_term: Literal["paper", "penalise", "relative"] = "paper"
+    """Form of the agent term (docs/agent_term.md). paper: the paper's equation, lam * E_pi[-sum_t r]
+    (lifts every learned reward toward the tanh ceiling); penalise: lam * E_pi[sum_t r]; relative: a
+    hinge on the policy's per-step reward against the preferred labelled segments', blind to a constant
+    added to r. lam 0 gives PEBBLE with every form."""
     steps: int | None = None
     """Environment steps of the run. None: the task's preset (MetaWorld 1M, DMC 500k)."""
     seed: int = 0

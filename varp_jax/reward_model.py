@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache, partial
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import flax.linen as nn
 import flax.struct
@@ -20,6 +20,9 @@ import numpy as np
 import optax
 
 from varp_jax.networks import MLP, concat
+
+AgentTerm = Literal["paper", "penalise", "relative"]
+AGENT_TERMS: tuple[str, ...] = ("paper", "penalise", "relative")
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,11 @@ class RewardConfig:
     """Stop the epochs early once the ensemble's training accuracy exceeds this (B-Pref: 0.97)."""
     lam: float = 0.01
     """Weight of the agent term L_agent. The paper gives no value; 0 reproduces PEBBLE exactly."""
+    agent_term: AgentTerm = "paper"
+    """Form of the agent term (see :func:`agent_term_value`): ``paper`` is the paper's equation
+    (eq:agent_loss), ``lam * mean_pi(-sum_t r)``; ``penalise`` the opposite sign,
+    ``lam * mean_pi(sum_t r)``; ``relative`` a hinge on the policy's per-step reward against the
+    preferred labelled segments', blind to a constant added to ``r``. Every form is 0 at ``lam = 0``."""
     normalise_by_length: bool = False
     """Use per-step mean instead of summed reward as the segment return (see ``varp_loss``)."""
     agent_segment_length: int = 50
@@ -160,25 +168,70 @@ def segment_returns(params: dict, obs: jax.Array, act: jax.Array, mask: jax.Arra
     return ret / jnp.maximum(jnp.sum(mask, axis=-1), 1.0) if normalise else ret
 
 
+def _masked_mean(x: jax.Array, w: jax.Array) -> jax.Array:
+    return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def agent_term_value(form: str, params: dict, prefs: PrefBatch, policy_segments: Segments,
+                     normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
+    """The agent term L_agent before its weight ``lam``, for ONE member, in one of three forms.
+
+    With ``R_pi`` the return of a policy segment (summed rewards, or the per-step mean when
+    ``normalise``) and ``T_pi`` the policy segments' mean length:
+
+    * ``paper`` (eq:agent_loss): ``mean_pi(-R_pi)``. Minimising it raises ``r`` on the policy's
+      states. The Bradley-Terry term is blind to a constant added to ``r``, so nothing holds the
+      rise back: ``r`` climbs on everything the network generalises to, up to the ``tanh`` ceiling
+      (``scripts/agent_term_diag.py`` measures it).
+    * ``penalise``: ``mean_pi(+R_pi)``, the paper's prose ("preventing r_nu from assigning large
+      rewards to unsuccessful behaviours"): a conservative term that lowers ``r`` on the policy's own
+      states. It is just as blind to a shift: it pushes everything toward the ``tanh`` floor.
+    * ``relative``: ``T_pi * relu(m_D - m_pi)``, where ``m_pi`` is the mean per-step reward on the
+      policy's segments and ``m_D`` that on the *preferred* segment of each labelled pair in the
+      minibatch (the mean of both for an "equal" label; pairs weighted by ``prefs.weight``). Per-step
+      means compare segments of different lengths (VARP's pairs are whole episodes, the policy
+      segments 50-step windows). Adding ``c`` to every reward adds ``c`` to both means, so the value
+      and its gradient are unchanged: the term cannot lift the whole reward. It asks only that the
+      policy's states be valued at least as highly per step as the better half of the labelled data,
+      and is 0 once they are (a hinge, so it cannot keep pushing the policy's states above the
+      labels). While active, its gradient raises ``r`` on the policy's states and lowers it on the
+      preferred labelled segments in equal measure. ``T_pi`` puts it in return units, so that
+      ``lam`` weighs it as the ``paper`` form's (1 when ``normalise``).
+    """
+    if form not in AGENT_TERMS:
+        raise ValueError(f"unknown agent term {form!r}; known: {', '.join(AGENT_TERMS)}")
+    if form != "relative":
+        ret = segment_returns(params, policy_segments.obs, policy_segments.act, policy_segments.mask,
+                              normalise, net)
+        return jnp.mean(-ret) if form == "paper" else jnp.mean(ret)
+    per_step = lambda o, a, m: segment_returns(params, o, a, m, True, net)
+    m_pi = jnp.mean(per_step(policy_segments.obs, policy_segments.act, policy_segments.mask))
+    y = prefs.label.astype(m_pi.dtype)
+    pref = ((1 - y) * per_step(prefs.obs_a, prefs.act_a, prefs.mask_a)
+            + y * per_step(prefs.obs_b, prefs.act_b, prefs.mask_b))
+    m_d = _masked_mean(pref, prefs.weight.astype(m_pi.dtype))
+    t_pi = 1.0 if normalise else jnp.mean(jnp.sum(policy_segments.mask.astype(m_pi.dtype), axis=-1))
+    return t_pi * jax.nn.relu(m_d - m_pi)
+
+
 def loss_terms(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
-               normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> tuple[jax.Array, dict]:
+               normalise: bool = False, net: Callable[[], nn.Module] | None = None,
+               form: str = "paper") -> tuple[jax.Array, dict]:
     """``varp_loss`` plus its parts ``{"bt", "agent", "logits"}`` (for metrics)."""
     logits = (segment_returns(params, prefs.obs_b, prefs.act_b, prefs.mask_b, normalise, net)
               - segment_returns(params, prefs.obs_a, prefs.act_a, prefs.mask_a, normalise, net))
     ce = optax.losses.sigmoid_binary_cross_entropy(logits=logits, labels=prefs.label)
-    w = prefs.weight.astype(ce.dtype)
-    bt = jnp.sum(ce * w) / jnp.maximum(jnp.sum(w), 1.0)
+    bt = _masked_mean(ce, prefs.weight.astype(ce.dtype))
     if policy_segments is None:
         agent = jnp.zeros_like(bt)
     else:
-        ret = segment_returns(params, policy_segments.obs, policy_segments.act, policy_segments.mask,
-                              normalise, net)
-        agent = jnp.mean(-ret)
+        agent = agent_term_value(form, params, prefs, policy_segments, normalise, net)
     return bt + lam * agent, {"bt": bt, "agent": agent, "logits": logits}
 
 
 def varp_loss(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
-              normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
+              normalise: bool = False, net: Callable[[], nn.Module] | None = None,
+              form: str = "paper") -> jax.Array:
     """L_VARP = L_VLM + L_agent for ONE member (paper eq:varp_loss), a differentiable scalar.
 
     * L_VLM (eq:vlm_loss): Bradley-Terry cross-entropy on the summed segment rewards,
@@ -186,17 +239,20 @@ def varp_loss(params: dict, prefs: PrefBatch, policy_segments: Segments | None, 
       padding pairs have weight 0). Our ``y`` is the index of the preferred segment, so
       ``y_paper = 1 - y`` (the paper writes ``y = 1`` for "a preferred"); ``y = 0.5`` gives the
       "equal" soft target. ``R = sum_t mask_t r_nu(s_t, a_t)`` supports variable-length segments.
-    * L_agent (eq:agent_loss): ``lam * mean_{policy segments}(-sum_t r_nu(s_t, a_t))``.
-      Because r_nu = tanh(.) is in [-1, 1], this term lies in ``[-lam*T, lam*T]``: minimising it
-      can only push r_nu toward +1 on the policy's states; it is bounded and cannot diverge.
+    * L_agent: ``lam * agent_term_value(form, ...)``; ``form="paper"`` is eq:agent_loss,
+      ``lam * mean_{policy segments}(-sum_t r_nu(s_t, a_t))``. Because r_nu = tanh(.) is in [-1, 1],
+      that term lies in ``[-lam*T, lam*T]``: minimising it can only push r_nu toward +1 on the
+      policy's states; it is bounded and cannot diverge. :func:`agent_term_value` gives the other
+      forms (``penalise``, ``relative``) and why.
     * ``normalise=True`` divides every return by its number of real steps (per-step mean),
       for both terms. ``lam = 0`` gives exactly the PEBBLE/B-Pref loss.
 
     Args: ``params`` one member's params; ``prefs`` a :class:`PrefBatch` ``[B, T, ...]``;
     ``policy_segments`` :class:`Segments` ``[M, T', ...]`` or ``None`` (no agent term); ``net`` the
-    custom network factory the params belong to (:attr:`RewardConfig.net`; ``None``: the MLP).
+    custom network factory the params belong to (:attr:`RewardConfig.net`; ``None``: the MLP);
+    ``form`` the agent term's form (:attr:`RewardConfig.agent_term`).
     """
-    return loss_terms(params, prefs, policy_segments, lam, normalise, net)[0]
+    return loss_terms(params, prefs, policy_segments, lam, normalise, net, form)[0]
 
 
 def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
@@ -219,7 +275,7 @@ def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> Rewar
 def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig
           ) -> tuple[RewardState, dict]:
     """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``."""
-    grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net), has_aux=True)
+    grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net, form=cfg.agent_term), has_aux=True)
     in_axes = (0, 0, None if pol_e is None else 0, None, None)
     (loss, aux), grads = jax.vmap(grad_fn, in_axes=in_axes)(
         state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)

@@ -114,7 +114,7 @@ def resolve(cfg: RunConfig) -> Resolved:
         raise ValueError(f"--reward-epochs must be >= 1, got {cfg.reward_epochs}")
     images = p["images"] if labeller == "vlm" else None
     sac_cfg = _sac_config(task, fam)
-    r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"))
+    r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"), agent_term=cfg.agent_term)
     if cfg.small:
         sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
         r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
