@@ -132,6 +132,12 @@ class RunConfig:
     mjx_ls_iterations: int = 8
     """MJX backend: at most this many line-search iterations per Newton step (20 before 12-19: as
     close to dm_control over 20 control steps and 2.2x the physics time on the CPU; the MJX section)."""
+    mjx_stagger: bool = True
+    """MJX backend: stagger the episodes. Environment ``j`` of ``B`` starts at control step
+    ``j * T // B`` of its first episode (truncated there, as a time limit; it is not stored for
+    preferences), so episode ends are spread evenly over time and every feedback session sees
+    episodes that ended since the last one. ``--no-mjx-stagger``: every environment of the batch
+    starts and ends its episodes together (the behaviour before 12-21)."""
     mjx_eval: Literal["host", "device"] = "host"
     """MJX backend: where evaluations run. host: in dm_control on the CPU (the CPU backend's evaluation
     pool and a host copy of the policy: the reference simulator, the CPU backend's own numbers, and
