@@ -5,7 +5,8 @@ first use of an environment name picks a headless GL backend). Everything not li
 ``__all__`` is internal and may change.
 
 * Environments: :func:`make_env`, :func:`register`, :class:`Env`, :class:`CameraSpec`,
-  :class:`EnvPool`, :data:`PAPER_TASKS`.
+  :class:`EnvPool`, :data:`PAPER_TASKS`, :func:`from_gymnasium` (any gymnasium MuJoCo env; task
+  names ``gym:<env_id>``).
 * Sketches: :class:`Camera`, :func:`project`, :func:`draw`, :func:`sketch_episode`, :class:`SketchStyle`.
 * SAC: :class:`SACConfig`, :class:`SACState`, :func:`sac_init`, :func:`sac_update`,
   :func:`sac_update_many`, :func:`sac_act`, :class:`ReplayBuffer`.
@@ -38,6 +39,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "PAPER_TASKS": ("varp_jax.envs", "PAPER_TASKS"),
     "UnknownTaskError": ("varp_jax.envs", "UnknownTaskError"),
     "EnvPool": ("varp_jax.envs.pool", "EnvPool"),
+    "from_gymnasium": ("varp_jax.envs", "from_gymnasium"),
     "Camera": ("varp_jax.camera", "Camera"),
     "project": ("varp_jax.sketch", "project"),
     "draw": ("varp_jax.sketch", "draw"),

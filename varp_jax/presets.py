@@ -41,6 +41,9 @@ FAMILY: dict[str, dict[str, Any]] = {
         checkpoint_every=100_000,  # ours
     ),
 }
+# gymnasium MuJoCo tasks (``gym:<env_id>``): continuous control like dm_control's, so B-Pref's DMC
+# settings (ours: the choice of family; the SAC preset is then DMC's with walker's lr).
+FAMILY["gym"] = dict(FAMILY["dmc"])
 
 # The MJX backend (walker, cheetah): environments batched on the accelerator. Ours.
 MJX_TASKS = ("walker-walk", "cheetah-run")
@@ -63,7 +66,7 @@ SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(3
 
 
 def preset(family: str, method: str, small: bool = False) -> dict[str, Any]:
-    """The merged preset of a task family (``metaworld``/``dmc``/``custom``) and a method."""
+    """The merged preset of a task family (``metaworld``/``dmc``/``gym``/``custom``) and a method."""
     if method not in METHOD:
         raise ValueError(f"unknown method {method!r}; known: {', '.join(METHOD)}")
     out = dict(FAMILY.get(family, FAMILY["metaworld"]))

@@ -1,4 +1,4 @@
-"""Environments: the task registry, MetaWorld v3 and dm_control tasks, and the worker pool.
+"""Environments: the task registry, MetaWorld v3, dm_control and gymnasium MuJoCo tasks, the worker pool.
 
 Importing this package chooses a headless ``MUJOCO_GL`` backend when none is set (MuJoCo,
 MetaWorld and dm_control fix their GL backend when first imported, so it must happen first).
@@ -9,6 +9,7 @@ from varp_jax.envs._gl import ensure_gl
 ensure_gl()
 
 from varp_jax.envs.base import CameraSpec, Env, EpisodeRecord  # noqa: E402
+from varp_jax.envs.gym_env import from_gymnasium  # noqa: E402
 from varp_jax.envs.registry import (  # noqa: E402
     PAPER_TASKS,
     UnknownTaskError,
@@ -19,4 +20,4 @@ from varp_jax.envs.registry import (  # noqa: E402
 )
 
 __all__ = ["CameraSpec", "Env", "EpisodeRecord", "PAPER_TASKS", "UnknownTaskError", "canonical_name",
-           "family", "make_env", "register", "ensure_gl"]
+           "family", "from_gymnasium", "make_env", "register", "ensure_gl"]
