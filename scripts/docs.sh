@@ -3,11 +3,11 @@
 # lists the public API (`varp_jax.__all__`), one page per submodule has the details.
 # Fails when pdoc fails or warns (e.g. an annotation or reference it cannot resolve), except for
 # the known warnings about third-party type aliases listed in ALLOWED below.
-#   bash scripts/docs.sh [OUT_DIR]        # default: site/
+#   bash scripts/docs.sh [SITE_DIR]        # default: site/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=python3; [ -x .venv/bin/python ] && PY=.venv/bin/python
-OUT="${1:-site}"
+SITE_DIR="${1:-site}"
 # warnings that are not ours: optax.OptState is an alias of a type optax does not export
 ALLOWED='Error parsing type annotation optax\.OptState .*ArrayTree'
 MODULES=$("$PY" - <<'PY'
@@ -21,7 +21,7 @@ names = ["varp_jax"] + sorted(f"varp_jax.{m.name}" for m in pkgutil.iter_modules
 print(" ".join(names))
 PY
 )
-rm -rf "$OUT"
+rm -rf "$SITE_DIR"
 LOG=$(mktemp)
 trap 'rm -f "$LOG"' EXIT
 # shellcheck disable=SC2086
@@ -33,7 +33,7 @@ for name in varp_jax.__all__:
 from pdoc.__main__ import cli
 sys.argv[0] = "pdoc"
 cli()'
-if ! "$PY" -c "$RUN_PDOC" --docformat restructuredtext -o "$OUT" $MODULES >"$LOG" 2>&1; then
+if ! "$PY" -c "$RUN_PDOC" --docformat restructuredtext -o "$SITE_DIR" $MODULES >"$LOG" 2>&1; then
   cat "$LOG" >&2
   echo "docs.sh: pdoc failed" >&2
   exit 1
@@ -44,4 +44,4 @@ if [ -n "$BAD" ]; then
   echo "docs.sh: pdoc warned (fix the docstring/annotation, or allow the warning in scripts/docs.sh)" >&2
   exit 1
 fi
-echo "API reference: $OUT/index.html ($(find "$OUT" -name '*.html' | wc -l) pages)"
+echo "API reference: $SITE_DIR/index.html ($(find "$SITE_DIR" -name '*.html' | wc -l) pages)"
