@@ -11,9 +11,9 @@
   1000 steps, or ``max_episode_steps=`` given to ``gymnasium.make``).
 * Success: ``info["success"]`` or ``info["is_success"]`` when the env gives one (checked with one
   step at construction), else ``has_success`` is False (gymnasium's own MuJoCo tasks have none).
-* Track point: the world position of body ``track``. Default: gymnasium's arm tasks' end effector
-  (``tips_arm`` for Pusher, ``fingertip`` for Reacher), else ``torso`` when the model has one, else
-  the first body under the worldbody.
+* Track point: the world position of body ``track`` (its frame's origin, ``data.xpos``). Default:
+  gymnasium's arm tasks' end effector (the gripper ``r_wrist_roll_link`` for Pusher, ``fingertip`` for
+  Reacher), else ``torso`` when the model has one, else the first body under the worldbody.
 * Camera: ``camera=`` (any :class:`CameraSpec`: a model camera by name, a free or a tracking camera),
   else one made from the model: a tracking camera following the track body from the side when the
   body's kinematic tree can move in the world (a free or slide joint at its root: Hopper, Walker2d,
@@ -37,8 +37,9 @@ from varp_jax.envs.base import CameraSpec, Env, attrs_restore, attrs_snapshot, m
 
 PREFIX = "gym:"
 DEFAULT_MAX_STEPS = 1000
-# End effectors of gymnasium's fixed-base arm tasks (their first body is a shoulder that barely moves).
-_DEFAULT_TRACK = {"Pusher": "tips_arm", "Reacher": "fingertip"}
+# End effectors of gymnasium's fixed-base arm tasks (their first body is a shoulder that barely moves):
+# Pusher's gripper (its origin lies on its palm; tips_arm's is the same point) and Reacher's fingertip.
+_DEFAULT_TRACK = {"Pusher": "r_wrist_roll_link", "Reacher": "fingertip"}
 _SUCCESS_KEYS = ("success", "is_success")
 # Attributes of gymnasium wrappers that describe the env rather than the episode.
 _WRAPPER_SKIP = ("_saved_kwargs", "_metadata", "_cached_spec", "_action_space", "_observation_space")
