@@ -58,17 +58,22 @@ RAY_KEYS = {"gpus_per_trial", "cpus_per_trial", "env", "max_retries"}
 HARVEST_FILES = ("config.json", "eval.jsonl", "metrics.jsonl", "summary.json")
 #: Claim kinds and their required keys (``docs/studies.md`` gives the verdict rules).
 CLAIM_KINDS: dict[str, set[str]] = {
-    "relative_gain": {"treatment", "baseline", "metric"},
+    "relative_gain": {"treatment", "baseline", "metric", "low"},
+    "lower": {"treatment", "baseline", "metric"},
     "less_than": {"cell", "metric", "value"},
     "value": {"cell", "metric", "low", "high"},
 }
-CLAIM_KEYS = {"kind", "text", "treatment", "baseline", "cell", "metric", "low", "high", "value", "tasks"}
-#: Metrics a claim may name: (source file, column) of a seed's final value.
-METRICS: dict[str, tuple[str, str]] = {
-    "return": ("eval", "eval_return"),
-    "success": ("eval", "eval_success"),
-    "misalignment": ("metrics", "misalignment"),
-    "episode_return": ("metrics", "episode_return"),
+CLAIM_KEYS = {"kind", "text", "treatment", "baseline", "cell", "metric", "low", "high", "value"}
+#: Metrics a claim may name: (source file, column, how a seed's value is taken from its rows):
+#: ``final`` the mean of the last ``final_evals`` rows, ``drop`` the largest fall below the running
+#: maximum (a measure of instability).
+METRICS: dict[str, tuple[str, str, str]] = {
+    "return": ("eval", "eval_return", "final"),
+    "success": ("eval", "eval_success", "final"),
+    "misalignment": ("metrics", "misalignment", "final"),
+    "episode_return": ("metrics", "episode_return", "final"),
+    "return_drop": ("eval", "eval_return", "drop"),
+    "success_drop": ("eval", "eval_success", "drop"),
 }
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
@@ -316,12 +321,14 @@ def cell_config(cell: Cell, *, seeds: Sequence[int], out: str, small: bool = Fal
     return RunConfig(**kw, seeds=",".join(map(str, seeds)), out=out, resume=resume)
 
 
-def cli_args(cfg: RunConfig) -> list[str]:
-    """The ``experiments.run`` flags of the fields of ``cfg`` that differ from RunConfig's defaults."""
+def cli_args(cfg: RunConfig, keep: typing.Iterable[str] = ()) -> list[str]:
+    """The ``experiments.run`` flags of the fields of ``cfg`` that differ from RunConfig's defaults or
+    are named in ``keep`` (a cell's own fields: a command keeps meaning the same if a default changes)."""
     args: list[str] = []
+    keep = set(keep)
     for f in dataclasses.fields(RunConfig):
         v = getattr(cfg, f.name)
-        if v == f.default:
+        if v == f.default and f.name not in keep:
             continue
         flag = "--" + f.name.replace("_", "-")
         if isinstance(v, bool):
@@ -408,7 +415,8 @@ def launches(paths: Paths, cell: Cell, states: Sequence[SeedState], *, small: bo
         seeds = tuple(st.seed for st in g)
         resume = any(st.state == "resume" for st in g)
         cfg = cell_config(cell, seeds=seeds, out=str(paths.cell_run(cell.name)), small=small, resume=resume)
-        out.append(Launch(seeds, resume, step, [sys.executable, "-m", "experiments.run", *cli_args(cfg)]))
+        argv = [sys.executable, "-m", "experiments.run", *cli_args(cfg, cell.fields)]
+        out.append(Launch(seeds, resume, step, argv))
     return out
 
 
@@ -529,6 +537,8 @@ class Runner:
         self.study, self.paths, self.jobs, self.log = study, paths, max(1, jobs), log
         self.env = dict(os.environ if env is None else env)
         self.env.setdefault("MUJOCO_GL", "egl")
+        root = str(Path(__file__).resolve().parents[1])  # experiments.run importable from any folder
+        self.env["PYTHONPATH"] = os.pathsep.join(x for x in (root, self.env.get("PYTHONPATH")) if x)
         if self.jobs > 1:  # several JAX processes on one GPU: none may reserve 75% of its memory
             self.env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         self.signals = 0
@@ -640,7 +650,7 @@ def run_ray(study: Study, paths: Paths, plan: Sequence[tuple[Cell, list[SeedStat
     failed: dict[str, int] = {}
     for t in trials:
         cell = study.cell(t.name.split("/")[0])
-        argv = [sys.executable, "-m", "experiments.run", *cli_args(t.cfg)]
+        argv = [sys.executable, "-m", "experiments.run", *cli_args(t.cfg, cell.fields)]
         prov = provenance(argv, 1 if t.name in errors else 0, t0, via="ray")
         lines = harvest(paths, cell, [t.seed], prov)
         log(f"[{'FAILED' if t.name in errors else 'done'}] {t.name}: " + "; ".join(lines))
