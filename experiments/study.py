@@ -433,6 +433,8 @@ def git_info(cwd: str | Path = ".") -> dict[str, Any]:
 
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no")
+    if commit is None and os.environ.get("VARP_JAX_COMMIT"):  # a copy of the tree without .git
+        return {"commit": os.environ["VARP_JAX_COMMIT"], "dirty": None, "commit_from": "VARP_JAX_COMMIT"}
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
