@@ -331,7 +331,9 @@ def cli_args(cfg: RunConfig, keep: typing.Iterable[str] = ()) -> list[str]:
         if v == f.default and f.name not in keep:
             continue
         flag = "--" + f.name.replace("_", "-")
-        if isinstance(v, bool):
+        if isinstance(v, bool) and "None" in str(f.type):  # bool | None: tyro takes a value
+            args += [flag, str(v)]
+        elif isinstance(v, bool):
             args.append(flag if v else "--no-" + f.name.replace("_", "-"))
         elif v is None:
             args += [flag, "None"]
