@@ -3,9 +3,12 @@
 MetaWorld tasks follow the scripted expert with Gaussian action noise (so the gripper's path
 means something); DMC tasks follow random actions or an open-loop sine policy. For every episode
 ``k`` the script writes ``OUT/<task>_ep<k>.png``: the plain final frame and the sketched frame side
-by side, and prints what it wrote.
+by side, and prints what it wrote (``:`` and ``/`` of a task name become ``_`` in the file name).
+gymnasium tasks (``gym:<env_id>``) act as DMC tasks do; an episode that terminates early (Hopper
+falls) is sketched up to its end.
 
     python -m experiments.sketch --task soccer --episodes 2 --out runs/sketch
+    python -m experiments.sketch --task gym:Hopper-v5 --episodes 1 --out runs/sketch
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ class SketchConfig:
     """Which task, how many episodes, how to act, where to write."""
 
     task: str = "soccer"
-    """Task name (drawer-open, soccer, sweep-into, walker, cheetah, or any registry name)."""
+    """Task name (drawer-open, soccer, sweep-into, walker, cheetah, gym:<env_id>, or any registry name)."""
     episodes: int = 2
     """Number of episodes to roll out and sketch."""
     out: Path = Path("runs/sketch")
@@ -93,7 +96,7 @@ def main(cfg: SketchConfig) -> list[Path]:
             sketched = sketch_episode(frame, track, env.camera(), style)  # the frame's own camera
             gap = np.full((cfg.size, cfg.gap, 3), 255, np.uint8)
             panel = np.concatenate([frame, gap, sketched], axis=1)
-            path = cfg.out / f"{cfg.task}_ep{k}.png"
+            path = cfg.out / f"{cfg.task.replace(':', '_').replace('/', '_')}_ep{k}.png"
             cv2.imwrite(str(path), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
             moved = float(np.linalg.norm(track[-1] - track[0]))
             print(f"wrote {path}  ({len(track) - 1} steps, track point moved {moved:.2f} m)")

@@ -207,6 +207,41 @@ def test_pool_with_early_terminations_and_register():
     assert make_env("hopper-alias").name == "gym:Hopper-v5" and family("hopper-alias") == "custom"
 
 
+MY_ENVS = """
+import gymnasium
+from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+
+
+def make_short_hopper(**kw):
+    return HopperEnv(**kw)
+
+
+def make_cartpole(**kw):
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    return CartPoleEnv(**kw)
+
+
+gymnasium.register(id="ShortHopper-v0", entry_point=make_short_hopper, max_episode_steps=77)
+gymnasium.register(id="NotMujoco-v0", entry_point=make_cartpole)
+"""
+
+
+def test_own_gymnasium_env_by_module_and_id(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """``gym:module:Id`` imports the module that registers the id (as gymnasium.make does); an entry
+    point outside gymnasium is judged by making the env once."""
+    (tmp_path / "my_gym_envs.py").write_text(MY_ENVS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    e = make_env("gym:my_gym_envs:ShortHopper-v0", width=64, height=64)
+    got = (e.name, e.max_episode_steps, e.track_body, family(e.name))
+    assert got == ("gym:my_gym_envs:ShortHopper-v0", 77, "torso", "gym")
+    e.reset(seed=0)
+    assert e.step(np.zeros(3))[0].shape == (11,)
+    e.close()
+    with pytest.raises(UnknownTaskError, match="its unwrapped env CartPoleEnv has no MuJoCo model/data"):
+        make_env("gym:my_gym_envs:NotMujoco-v0")
+
+
 def test_bad_ids_non_mujoco_envs_and_bodies_fail_clearly(tmp_path: Path):
     with pytest.raises(UnknownTaskError, match=r"unknown gymnasium environment id 'Hoper-v5' \(did you mean "
                                                r"gym:Hopper-v5"):
@@ -227,13 +262,14 @@ def test_bad_ids_non_mujoco_envs_and_bodies_fail_clearly(tmp_path: Path):
 
 
 # ---------------------------------------------------------------------------------------------- runs
-STEPS = 1000
+STEPS = 600  # tiny: with 2 envs, Hopper's falls end many episodes, so feedback at 200 and 400 has pairs
 
 
 def _cfg(out: Path, method: str, **kw: Any) -> RunConfig:
-    base: dict[str, Any] = dict(task="gym:Hopper-v5", method=method, labeller="scripted", small=True,
-                                steps=STEPS, out=str(out), eval_episodes=1, log_every=500, progress=False,
-                                seed_steps=100, unsup_steps=100, num_interact=300, compile_cache="")
+    base: dict[str, Any] = dict(task="gym:Hopper-v5", method=method, small=True, steps=STEPS, out=str(out),
+                                labeller="auto" if method == "sac" else "scripted", eval_episodes=1,
+                                log_every=300, progress=False, seed_steps=100, unsup_steps=100,
+                                num_interact=200, compile_cache="")
     base.update(kw)
     return RunConfig(**base)
 
@@ -243,38 +279,56 @@ def _host(out: Path, step: int) -> dict[str, Any]:
         return pickle.load(f)
 
 
-def test_sac_run_to_the_end(tmp_path: Path):
-    s = run_cli.main(_cfg(tmp_path / "sac", "sac", labeller="auto"))
-    assert s["steps"] == STEPS and np.isfinite(s["episode_return"])
+def _same(a: Any, b: Any, where: str) -> None:
+    """Exact equality of nested dicts/lists/arrays/objects (a checkpoint's host state)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), where
+        for k in a:
+            _same(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    elif hasattr(a, "__dict__") and not isinstance(a, type):
+        _same(vars(a), vars(b), where)
+    else:
+        assert a == b or (a != a and b != b), where  # NaN == NaN here
 
 
-def test_pebble_run_and_resume_mid_episode(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    """A PEBBLE run to the end (many Hopper episodes end early, preferences are labelled), then the
-    same run interrupted at step 500 and resumed ends in the same replay buffer, episodes and labels."""
+def test_pebble_run_to_the_end(tmp_path: Path):
+    """``experiments.run --task gym:Hopper-v5 --method pebble --small``: runs to the end, labels
+    preferences, and its stored episodes were ended by falls (terminated), not the time limit."""
+    s = run_cli.main(_cfg(tmp_path / "pebble", "pebble"))
+    assert s["steps"] == STEPS and s["labels_used"] > 0 and np.isfinite(s["episode_return"])
+    lengths = [len(e["true_rewards"]) for e in _host(tmp_path / "pebble", STEPS)["store"]["episodes"]]
+    assert len(lengths) >= 4 and max(lengths) < 1000
+
+
+def test_sac_run_and_resume_mid_episode(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]):
+    """A SAC run to the end; the same run interrupted at step 300 and resumed (the gym envs' episodes
+    in progress restored from their snapshots) ends in the same replay buffer, env states and RNG."""
     from varp_jax import train
     from varp_jax.run_io import RunInterrupted
 
-    out_a = tmp_path / "a"
-    s = run_cli.main(_cfg(out_a, "pebble"))
-    assert s["steps"] == STEPS and s["labels_used"] > 0
-    a = _host(out_a, STEPS)
-    lengths = [len(e["true_rewards"]) for e in a["store"]["episodes"]]
-    assert lengths and max(lengths) < 1000  # ended by falls (terminated), not the time limit
-
+    s = run_cli.main(_cfg(tmp_path / "a", "sac"))
+    assert s["steps"] == STEPS and np.isfinite(s["episode_return"])
     real = train._stop_if_asked
 
-    def stop_at_500(learners: list, stop: Any) -> None:
-        if learners[0].step >= 500 and stop.signame is None:
-            stop.signame = "SIGINT"
+    def stop_at_300(learners: list, stop: Any) -> None:
+        if learners[0].step >= 300 and stop.signame is None:
+            stop.signame = "SIGINT"  # as a Ctrl-C is recorded
         real(learners, stop)
 
-    out_b = tmp_path / "b"
-    monkeypatch.setattr(train, "_stop_if_asked", stop_at_500)
+    monkeypatch.setattr(train, "_stop_if_asked", stop_at_300)
     with pytest.raises(RunInterrupted):
-        run_cli.main(_cfg(out_b, "pebble"))
+        run_cli.main(_cfg(tmp_path / "b", "sac"))
     monkeypatch.setattr(train, "_stop_if_asked", real)
-    s_b = run_cli.main(_cfg(out_b, "pebble", resume=True))
-    assert s_b["steps"] == STEPS
-    b = _host(out_b, STEPS)
-    for k in ("replay", "store", "envs", "prefs"):
-        assert pickle.dumps(a[k]) == pickle.dumps(b[k]), k
+    capsys.readouterr()
+    assert run_cli.main(_cfg(tmp_path / "b", "sac", resume=True))["steps"] == STEPS
+    assert "restored the 2 episodes in progress at step 300" in capsys.readouterr().out
+    a, b = _host(tmp_path / "a", STEPS), _host(tmp_path / "b", STEPS)
+    for k in ("replay", "envs", "rng", "episodes", "step", "eval"):
+        _same(a[k], b[k], k)

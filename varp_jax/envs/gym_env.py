@@ -99,7 +99,11 @@ def check_gym_id(env_id: str) -> str:
             raise UnknownTaskError(f"gym:{env_id} is not a MuJoCo environment (entry point {entry}). "
                                    f"{_accepted()}")
         return env_id
-    env = gymnasium.make(env_id)
+    try:
+        env = gymnasium.make(env_id)
+    except Exception as e:  # noqa: BLE001 - whatever the env's constructor raises, said with the id
+        raise UnknownTaskError(f"gym:{env_id} cannot be made: {type(e).__name__}: {str(e).rstrip('.')}. "
+                               f"{_accepted()}") from e
     try:
         _mujoco_of(env, env_id)
     finally:
