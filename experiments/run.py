@@ -122,14 +122,11 @@ def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
               f"evaluations {where}")
     if len(rs) == 1:
         summaries = make_trainer(r).run()
-    elif r.backend == "mjx":  # one seed's batch already fills the card: the seeds run one after another
-        print(f"MJX: the {len(rs)} seeds run one after another (each its own run directory)")
-        summaries = []
-        for q in rs:  # each seed's summary is written as it finishes, not after the last seed
-            print(f"seed {q.run.seed}: {q.out}")
-            summaries.append(make_trainer(q).run())
-            write_summary(q, summaries[-1])
-        return summaries
+    elif r.backend == "mjx":  # the seeds' device loops as one vmapped program
+        from varp_jax.mjx.loop import MJXSeedsTrainer
+
+        print(f"MJX: the {len(rs)} seeds run as one vmapped program (each its own run directory)")
+        summaries = MJXSeedsTrainer(rs).run()
     else:
         summaries = MultiSeedTrainer(rs).run()
     summaries = summaries if isinstance(summaries, list) else [summaries]

@@ -98,9 +98,60 @@ def test_time_limit_resets_the_batch():
     step = jax.jit(task.step)
     for i in range(4):
         st, out = step(st, jnp.zeros((3, task.act_dim)), jax.random.key(i + 1))
-        assert bool(out.truncated) == (i == 3)
-    assert int(st.t) == 0
+        assert out.truncated.tolist() == [i == 3] * 3
+    assert st.t.tolist() == [0, 0, 0]
     assert not np.allclose(np.asarray(st.obs), np.asarray(out.next_obs))  # next_obs is the last state
+
+
+def test_stagger_offsets_spread_the_episode_ends():
+    """Staggered, the episode ends of B environments cover the T control steps of an episode evenly
+    (aligned, all B end at one step), and a chunk needs at most ceil(B * K / T) fresh states."""
+    from varp_jax.mjx.envs import max_resets, stagger_offsets
+
+    assert stagger_offsets(4, 1000).tolist() == [0, 250, 500, 750]
+    for B, T, K in ((512, 1000, 50), (4, 1000, 50), (2048, 1000, 50), (8, 4, 2)):
+        o = stagger_offsets(B, T)
+        ends = np.bincount((T - o) % T, minlength=T)  # control step (mod T) each env's episodes end at
+        assert ends.sum() == B and ends.max() - ends.min() <= 1  # every step ends B/T of them, rounded
+        per_chunk = ends.reshape(-1, K).sum(1)
+        assert per_chunk.max() - per_chunk.min() <= 1
+        assert max_resets(o, K, T) == -(-B * K // T) >= per_chunk.max()
+    assert max_resets(np.zeros(512, np.int32), 50, 1000) == 512  # aligned: the whole batch at once
+    with pytest.raises(ValueError, match="divide"):
+        max_resets(stagger_offsets(8, 1000), 30, 1000)
+
+
+def test_staggered_step_resets_only_the_environments_at_their_time_limit():
+    """8 cheetahs, 4 control steps per episode, started at steps 0, 0, 1, 1, 2, 2, 3, 3: at every
+    control step two of them reach the time limit and continue from the fresh states drawn for
+    their chunk (the top ``max_resets`` by control step), the others go on from where they were."""
+    from varp_jax.mjx.envs import max_resets, stagger_offsets
+
+    task = make_mjx_task("cheetah", action_repeat=250)
+    T, B, K = task.max_episode_steps, 8, 2
+    o = stagger_offsets(B, T)
+    R = max_resets(o, K, T)
+    st = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), B)._replace(t=jnp.asarray(o))
+    step = jax.jit(task.step_staggered)
+    fresh_reset = jax.jit(task.reset, static_argnums=1)
+    ended = []
+    for i in range(2 * T):
+        if i % K == 0:
+            sel = jax.lax.top_k(st.t, R)[1]
+            fresh = fresh_reset(jax.random.key(100 + i), R)
+        prev = st
+        st, out = step(st, jnp.zeros((B, task.act_dim)), fresh, sel)
+        done = np.asarray(out.truncated)
+        ended.append(np.flatnonzero(done).tolist())
+        np.testing.assert_array_equal(np.asarray(st.t), np.where(done, 0, np.asarray(prev.t) + 1))
+        obs, nxt = np.asarray(st.obs), np.asarray(out.next_obs)
+        slot = {int(e): k for k, e in enumerate(np.asarray(sel))}
+        for e in range(B):
+            want = np.asarray(fresh.obs)[slot[e]] if done[e] else nxt[e]
+            np.testing.assert_array_equal(obs[e], want)
+    assert [len(x) for x in ended] == [2] * (2 * T)
+    assert sorted(sum(ended[:T], [])) == list(range(B))  # each env once per episode length
+    assert ended[:T] == ended[T:]
 
 
 def test_task_defaults_are_a_runs_solver_settings():
@@ -129,8 +180,9 @@ def _cfg(out: Path, **kw) -> RunConfig:
         labeller="scripted",
         backend="mjx",
         small=True,
-        steps=8000,
+        steps=6000,
         num_envs=4,
+        num_interact=1000,
         out=str(out),
         eval_episodes=2,
         log_every=2000,
@@ -141,40 +193,88 @@ def _cfg(out: Path, **kw) -> RunConfig:
     return RunConfig(**base)
 
 
+def record_sessions(mp: pytest.MonkeyPatch) -> dict:
+    """Spy on MJX trainers (per run directory): the call-end step each stored episode arrived at and
+    its length, and each feedback session's step and its new pairs' episode ids."""
+    log: dict = {}
+    real_pull, real_fb = mjx_loop.MJXTrainer._pull_episodes, mjx_loop.MJXTrainer.feedback_session
+
+    def mine(t) -> dict:
+        return log.setdefault(t.out.name, {"arrived": {}, "length": {}, "sessions": []})
+
+    def pull(self) -> None:
+        n0 = self.store.first_id + len(self.store)
+        real_pull(self)
+        for e in range(n0, self.store.first_id + len(self.store)):
+            mine(self)["arrived"][e] = self.step
+            mine(self)["length"][e] = len(self.store.get(e).true_rewards)
+
+    def feedback(self) -> None:
+        before = len(self.prefs)
+        real_fb(self)
+        keys, pairs = self.prefs._keys, self.prefs.pairs
+        eps = [(keys[pairs["seg_a"][i]][0], keys[pairs["seg_b"][i]][0])
+               for i in range(before, len(self.prefs))]
+        mine(self)["sessions"].append((self.step, eps))
+
+    mp.setattr(mjx_loop.MJXTrainer, "_pull_episodes", pull)
+    mp.setattr(mjx_loop.MJXTrainer, "feedback_session", feedback)
+    return log
+
+
 @pytest.fixture(scope="module")
-def mjx_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, int]:
-    """One uninterrupted 4000-step MJX VARP run (its directory, what it printed, and the size of the
-    loop's jit cache before it), shared by the tests below (they copy it before changing it)."""
+def mjx_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, int, dict]:
+    """One uninterrupted 6000-step MJX VARP run, staggered (its directory, what it printed, the size of
+    the loop's jit cache before it, and :func:`record_sessions`' log), shared by the tests below
+    (they copy it before changing it)."""
     import contextlib
     import io
 
     out = tmp_path_factory.mktemp("mjx") / "run"
     compiled = mjx_loop._run_chunks._cache_size()
     printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        run_cli.main(_cfg(out, steps=4000))
-    return out, printed.getvalue(), compiled
+    with contextlib.redirect_stdout(printed), pytest.MonkeyPatch.context() as mp:
+        log = record_sessions(mp)
+        run_cli.main(_cfg(out))
+    return out, printed.getvalue(), compiled, log["run"]
+
+
+def test_staggered_sessions_see_episodes_that_ended_since_the_last_one(mjx_run):
+    """4 staggered environments start at control steps 0, 250, 500, 750: their whole episodes end at
+    control steps 1000, 1250, 1500 (env steps 4000, 5000, 6000), one per feedback session
+    (--num-interact 1000), and every session after the first pairs the episode that ended since the
+    one before. Only whole episodes are stored (the first episodes cut short are not)."""
+    log = mjx_run[3]
+    assert sorted(log["arrived"].values()) == [4000, 5000, 6000]
+    assert set(log["length"].values()) == {1000}
+    steps = [s for s, _ in log["sessions"]]
+    assert steps == [5000, 6000]
+    for (prev, _), (step, eps) in zip(log["sessions"], log["sessions"][1:], strict=False):
+        new = {e for e, at in log["arrived"].items() if prev < at <= step}
+        assert new and any(a in new or b in new for a, b in eps), (step, new, eps)
+        assert all(log["arrived"][a] <= step and log["arrived"][b] <= step for a, b in eps)
 
 
 def test_mjx_run_end_to_end_and_resume(mjx_run, tmp_path):
     """A preference run on the jitted loop: feedback sessions happen, the learned reward is trained,
-    metrics/eval/checkpoints land in the usual run directory, and --resume continues it."""
+    metrics/eval/checkpoints land in the usual run directory, and --resume continues it (with more
+    --steps: the ring keeps its capacity)."""
     import shutil
 
-    src, printed, compiled = mjx_run
+    src, printed, compiled, _ = mjx_run
     assert "backend: MJX" in printed and "first MJX device call done in" in printed
     out = tmp_path / "run"
     shutil.copytree(src, out)
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert rows[-1]["step"] == 4000 and rows[-1]["episodes"] == 4
+    assert rows[-1]["step"] == 6000 and rows[-1]["episodes"] == 3  # whole episodes
     assert (out / "checkpoints" / "LATEST").exists()
     run_cli.main(_cfg(out, steps=8000, resume=True))
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows]
     assert steps == sorted(steps) and steps[-1] == 8000
     last = rows[-1]
-    assert last["episodes"] == 8
-    assert last["labels_used"] > 0 and last["queries"] > 0
+    assert last["episodes"] == 5  # env 1's at 7000, env 0's second at 8000
+    assert last["labels_used"] > 0 and last["queries"] == 32  # 4 sessions of 8
     assert np.isfinite(last["sac_critic_loss"]) and last["sac_critic_loss"] > 0
     assert "time_device_loop" in last
     evals = [json.loads(x) for x in (out / "eval.jsonl").read_text().splitlines()]
@@ -194,50 +294,63 @@ def _rows(out: Path, name: str) -> list[dict]:
     return [{k: v for k, v in r.items() if not k.startswith("time") and k != "steps_per_s"} for r in rows]
 
 
+def _final(o: Path, step: int) -> tuple[dict, list]:
+    """The host state and the arrays of the checkpoint at ``step``."""
+    import pickle
+
+    import orbax.checkpoint as ocp
+
+    d = o / "checkpoints" / f"step_{step:09d}"
+    with open(d / "host.pkl", "rb") as f:
+        host = pickle.load(f)
+    arrays = ocp.StandardCheckpointer().restore((d / "jax").absolute())
+    return host, jax.tree_util.tree_flatten_with_path(arrays)[0]
+
+
+HOST_KEYS = ("store", "prefs", "schedule", "rng", "episodes", "step", "episodes_seen")
+
+
+def _stop_at(monkeypatch, step: int) -> None:
+    real_stop = mjx_loop._stop_if_asked
+
+    def stop(learners: list, s) -> None:
+        if learners[0].step >= step and s.signame is None:
+            s.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
+        real_stop(learners, s)
+
+    monkeypatch.setattr(mjx_loop, "_stop_if_asked", stop)
+
+
 def test_mjx_resume_mid_episode_equals_the_uninterrupted_run(mjx_run, tmp_path, monkeypatch):
-    """Interrupted at step 3000 (750 control steps into the episodes) and resumed, an MJX run logs
-    exactly what the uninterrupted run logs and ends in the same state. This needs the constraint
-    solver's warm start in the checkpoint: with qpos/qvel alone the runs part from the step after
-    the resume (measured: eval returns differ from the next evaluation on)."""
+    """Interrupted at step 3000 (750 control steps into env 0's episode, the others' at other steps)
+    and resumed, a staggered MJX run logs exactly what the uninterrupted run logs and ends in the
+    same state. This needs the constraint solver's warm start in the checkpoint: with qpos/qvel alone
+    the runs part from the step after the resume (measured: eval returns differ from the next
+    evaluation on)."""
     import pickle
 
     from varp_jax.run_io import RunInterrupted
 
     src = mjx_run[0]
     out = tmp_path / "run"
-    real_stop = mjx_loop._stop_if_asked
-
-    def stop_at_3000(learners: list, stop) -> None:
-        if learners[0].step >= 3000 and stop.signame is None:
-            stop.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
-        real_stop(learners, stop)
-
-    monkeypatch.setattr(mjx_loop, "_stop_if_asked", stop_at_3000)
+    _stop_at(monkeypatch, 3000)
     with pytest.raises(RunInterrupted):
-        run_cli.main(_cfg(out, steps=4000))
-    monkeypatch.setattr(mjx_loop, "_stop_if_asked", real_stop)
+        run_cli.main(_cfg(out))
+    monkeypatch.undo()
     assert (out / "checkpoints" / "step_000003000").exists()
-    run_cli.main(_cfg(out, steps=4000, resume=True))
+    run_cli.main(_cfg(out, resume=True))
     for name in ("eval", "metrics"):
         assert _rows(out, name) == _rows(src, name), name
-    assert [r["step"] for r in _rows(out, "eval")] == [1000, 2000, 3000, 4000]
-
-    def final(o: Path) -> tuple[dict, list]:
-        import orbax.checkpoint as ocp
-
-        d = o / "checkpoints" / "step_000004000"
-        with open(d / "host.pkl", "rb") as f:
-            host = pickle.load(f)
-        arrays = ocp.StandardCheckpointer().restore((d / "jax").absolute())
-        return host, jax.tree_util.tree_flatten_with_path(arrays)[0]
-
-    (ha, ja), (hb, jb) = final(src), final(out)
-    assert hb["env_fields"] == list(mjx_loop.ENV_FIELDS)
-    for k in ("store", "prefs", "schedule", "rng", "episodes", "step"):
-        assert pickle.dumps(ha[k]) == pickle.dumps(hb[k]), k  # the 4 episodes with their paths, labels
+    assert [r["step"] for r in _rows(out, "eval")] == [1000, 2000, 3000, 4000, 5000, 6000]
+    (ha, ja), (hb, jb) = _final(src, 6000), _final(out, 6000)
+    assert hb["env_fields"] == list(mjx_loop.ENV_FIELDS) and hb["stagger"] is True
+    for k in HOST_KEYS:
+        assert pickle.dumps(ha[k]) == pickle.dumps(hb[k]), k  # the 3 episodes with their paths, labels
     assert [p for p, _ in ja] == [p for p, _ in jb] and len(ja) > 20
     for (path, x), (_, y) in zip(ja, jb, strict=True):  # ring, SAC/reward params, env states, keys
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+    with pytest.raises(ValueError, match="--mjx-stagger"):  # a staggered run resumes staggered
+        run_cli.main(_cfg(out, steps=7000, resume=True, mjx_stagger=False))
 
 
 def _ring(L: int, B: int, d: int, key: jax.Array) -> mjx_loop.Ring:
@@ -347,32 +460,54 @@ def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp
     """``--async-eval`` on the MJX backend: each evaluation runs on the host while the device loop
     goes on, and eval.jsonl and metrics.jsonl hold what the synchronous run logged."""
     out = tmp_path / "run"
-    run_cli.main(_cfg(out, steps=4000, async_eval=True))
+    run_cli.main(_cfg(out, async_eval=True))
     for name in ("eval", "metrics"):
         assert _rows(out, name) == _rows(mjx_run[0], name), name
 
 
-def test_mjx_seeds_run_one_after_another(mjx_run, tmp_path, monkeypatch):
-    """``--seeds`` on the MJX backend: one run directory per seed, run in turn. Seed 0 logs exactly
-    what the single seed-0 run logs, and its summary.json is written before seed 1 starts; seed 1
-    differs; --resume of the finished seeds adds nothing."""
-    import varp_jax.launch as launch
+SEED_RTOL = 1e-4  # see test_mjx_seeds_vmapped_equal_lone_runs
+
+
+def _close_rows(a: list[dict], b: list[dict], rtol: float) -> None:
+    """Rows with the same keys and steps, and values equal to ``rtol`` (relative to the larger)."""
+    assert [sorted(r) for r in a] == [sorted(r) for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        for k, va in ra.items():
+            vb = rb[k]
+            if isinstance(va, float) or isinstance(vb, float):
+                assert abs(va - vb) <= rtol * max(abs(va), abs(vb), 1e-3), (ra["step"], k, va, vb)
+            else:
+                assert va == vb, (ra["step"], k, va, vb)
+
+
+def test_mjx_seeds_vmapped_equal_lone_runs(mjx_run, tmp_path, monkeypatch):
+    """``--seeds 0,1`` on the MJX backend: one vmapped program for both seeds, one run directory
+    each. Interrupted at step 3000 and resumed (both seeds checkpoint and resume together), seed 0
+    logs what the lone seed-0 run logs, its episodes and feedback sessions included; seed 1 differs;
+    --resume of the finished seeds adds nothing. The tolerance: under vmap XLA batches the matrix
+    products and reductions of SAC and the reward model, which may round differently in the last
+    bits, and the physics and training carry such differences on; SEED_RTOL bounds what the rows may
+    differ by (measured on this CPU: see the docs)."""
+    from varp_jax.run_io import RunInterrupted
 
     out = tmp_path / "seeds"
-    made, real = [], launch.make_trainer
-
-    def spy(q):  # which seeds' summaries exist when each seed's trainer is made
-        made.append((q.run.seed, sorted(p.parent.name for p in out.glob("s*/summary.json"))))
-        return real(q)
-
-    monkeypatch.setattr(launch, "make_trainer", spy)
-    summaries = run_cli.main(_cfg(out, steps=4000, seeds="0,1"))
-    assert made == [(0, []), (1, ["s0"])]
-    assert [s["steps"] for s in summaries] == [4000, 4000]
+    _stop_at(monkeypatch, 3000)
+    with pytest.raises(RunInterrupted):
+        run_cli.main(_cfg(out, seeds="0,1"))
+    monkeypatch.undo()
+    assert (out / "s0" / "checkpoints" / "step_000003000").exists()
+    assert (out / "s1" / "checkpoints" / "step_000003000").exists()
+    compiled = mjx_loop._run_chunks_seeds._cache_size()
+    with pytest.MonkeyPatch.context() as mp:
+        log = record_sessions(mp)
+        summaries = run_cli.main(_cfg(out, seeds="0,1", resume=True))
+    assert mjx_loop._run_chunks_seeds._cache_size() - compiled <= 1
+    assert [s["steps"] for s in summaries] == [6000, 6000]
     for name in ("eval", "metrics"):
-        assert _rows(out / "s0", name) == _rows(mjx_run[0], name), name
+        _close_rows(_rows(out / "s0", name), _rows(mjx_run[0], name), SEED_RTOL)
+    assert log["s0"]["sessions"] == [x for x in mjx_run[3]["sessions"] if x[0] > 3000]
     assert _rows(out / "s1", "eval") != _rows(out / "s0", "eval")
     assert json.loads((out / "s1" / "config.json").read_text())["run"]["seed"] == 1
     before = {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")}
-    run_cli.main(_cfg(out, steps=4000, seeds="0,1", resume=True))
+    run_cli.main(_cfg(out, seeds="0,1", resume=True))
     assert {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")} == before

@@ -13,9 +13,13 @@ physics steps (walker: 10 = 0.025 s / 0.0025 s; cheetah: 1), and an episode is 1
 * initial states are drawn with ``jax.random`` (same distributions as dm_control's
   ``randomize_limited_and_rotational_joints``, and cheetah's 200 settling steps), so the same seed
   does not give the same initial state as the CPU backend;
-* every environment of a batch resets at the same step: there are no early terminations in these
-  tasks, so episodes of a batch stay aligned, and the batch is reset at once (one branch, not a
-  per-environment select, which would pay cheetah's 200 settling steps at every step).
+* episode ends: :meth:`MJXTask.step` resets the whole batch at once (every environment at the same
+  step: these tasks have no early terminations, so the episodes of a batch stay aligned; one branch,
+  not a per-environment select, which would pay cheetah's 200 settling steps at every step).
+  :meth:`MJXTask.step_staggered` steps environments whose episodes are at different control steps
+  (:func:`stagger_offsets`): those whose time limit comes take one of a few fresh states drawn
+  beforehand (:func:`max_resets` of them per chunk of control steps), so the resets cost what the
+  batch reset costs, spread over time.
 """
 
 # before mujoco: importing varp_jax.envs picks a headless GL backend (MuJoCo fixes it on import), so
@@ -41,7 +45,7 @@ class EnvState(NamedTuple):
 
     data: mjx.Data
     obs: jax.Array
-    t: jax.Array  # [] int32, the same for every environment of the batch
+    t: jax.Array  # [B] int32: each environment's control step in its episode
 
 
 class StepOut(NamedTuple):
@@ -50,7 +54,7 @@ class StepOut(NamedTuple):
 
     next_obs: jax.Array  # [B, d]
     reward: jax.Array  # [B]
-    truncated: jax.Array  # [] bool: the episode ended (time limit) at this step
+    truncated: jax.Array  # [B] bool: the episode ended (time limit) at this step
     track: jax.Array  # [B, 3] torso position after the step
     qpos: jax.Array  # [B, nq] after the step (to render a frame on the host)
     qvel: jax.Array  # [B, nv]
@@ -153,9 +157,9 @@ class MJXTask:
         return self._refresh(d)
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:
-        """``num_envs`` fresh episodes."""
+        """``num_envs`` fresh episodes (at control step 0)."""
         data = jax.vmap(self._reset_one)(jax.random.split(key, num_envs))
-        return EnvState(data, jax.vmap(self.observe)(data), jnp.zeros((), jnp.int32))
+        return EnvState(data, jax.vmap(self.observe)(data), jnp.zeros((num_envs,), jnp.int32))
 
     def _step_one(self, d: mjx.Data, action: jax.Array) -> tuple[mjx.Data, jax.Array]:
         d = d.replace(ctrl=jnp.clip(action, -1.0, 1.0))
@@ -168,17 +172,39 @@ class MJXTask:
 
         return jax.lax.fori_loop(0, self.action_repeat, repeat, (d, jnp.zeros((), jnp.float32)))
 
-    def step(self, state: EnvState, action: jax.Array, key: jax.Array) -> tuple[EnvState, StepOut]:
-        """One control step of every environment; at the time limit the batch is reset (with
-        ``key``) and ``next_obs`` keeps the last observation."""
+    def _advance(self, state: EnvState, action: jax.Array) -> tuple[mjx.Data, StepOut]:
         data, reward = jax.vmap(self._step_one)(state.data, action)
         next_obs = jax.vmap(self.observe)(data)
-        t = state.t + 1
-        truncated = t >= self.max_episode_steps
-        out = StepOut(next_obs, reward, truncated, data.xpos[:, self.torso], data.qpos, data.qvel)
+        truncated = state.t + 1 >= self.max_episode_steps
+        return data, StepOut(next_obs, reward, truncated, data.xpos[:, self.torso], data.qpos, data.qvel)
+
+    def step(self, state: EnvState, action: jax.Array, key: jax.Array) -> tuple[EnvState, StepOut]:
+        """One control step of every environment of an aligned batch (all at the same control step);
+        at the time limit the batch is reset (with ``key``) and ``next_obs`` keeps the last
+        observation."""
+        data, out = self._advance(state, action)
         b = action.shape[0]
-        fresh = jax.lax.cond(truncated, lambda: self.reset(key, b), lambda: EnvState(data, next_obs, t))
+        fresh = jax.lax.cond(out.truncated[0], lambda: self.reset(key, b),
+                             lambda: EnvState(data, out.next_obs, state.t + 1))
         return fresh, out
+
+    def step_staggered(self, state: EnvState, action: jax.Array, fresh: EnvState,
+                       sel: jax.Array) -> tuple[EnvState, StepOut]:
+        """One control step of environments at any control steps of their episodes. An environment
+        whose time limit comes at this step continues from a fresh state: environment ``sel[i]``
+        takes ``fresh[i]`` (``fresh``: ``R`` states from :meth:`reset`, ``sel``: ``R`` distinct
+        environment indices). Every environment that reaches its time limit must be in ``sel``
+        (:func:`max_resets` says how many can in a chunk); the others in it keep their state."""
+        data, out = self._advance(state, action)
+        ts = out.truncated[sel]
+
+        def pick(f: jax.Array, x: jax.Array) -> jax.Array:
+            keep = ts.reshape(ts.shape + (1,) * (f.ndim - 1))
+            return x.at[sel].set(jnp.where(keep, f, x[sel]))
+
+        data = jax.tree.map(pick, fresh.data, data)
+        obs = pick(fresh.obs, out.next_obs)
+        return EnvState(data, obs, jnp.where(out.truncated, 0, state.t + 1)), out
 
     def track_point(self, data: mjx.Data) -> jax.Array:
         """Torso positions ``[B, 3]``."""
@@ -250,7 +276,28 @@ def set_state(task: MJXTask, qpos: Any, qvel: Any, **fields: Any) -> EnvState:
         return task._refresh(mjx.make_data(task.model).replace(qpos=qp, qvel=qv, **kw))
 
     data = jax.vmap(one)(qpos, qvel, fields)
-    return EnvState(data, jax.vmap(task.observe)(data), jnp.zeros((), jnp.int32))
+    return EnvState(data, jax.vmap(task.observe)(data), jnp.zeros((qpos.shape[0],), jnp.int32))
+
+
+def stagger_offsets(num_envs: int, episode_steps: int) -> np.ndarray:
+    """The first control step of each environment's first episode when episodes are staggered:
+    ``j * T // B`` for environment ``j`` of ``B`` (``T`` control steps per episode), so the episode
+    ends are spread evenly over the ``T`` control steps (each step ends ``B / T`` of them, at
+    ``B >= T`` every step ends some). Environment 0 starts a whole episode; the others' first
+    episodes are cut short by the time limit (``T - offset`` steps)."""
+    j = np.arange(num_envs, dtype=np.int64)
+    return (j * int(episode_steps) // int(num_envs)).astype(np.int32)
+
+
+def max_resets(offsets: np.ndarray, chunk: int, episode_steps: int) -> int:
+    """The most environments whose time limit falls in one chunk of ``chunk`` control steps (a
+    chunk starts at a multiple of ``chunk``, which divides ``episode_steps``), for environments
+    started at control steps ``offsets``: how many fresh states a chunk of
+    :meth:`MJXTask.step_staggered` needs. (For :func:`stagger_offsets`: ``ceil(B * chunk / T)``.)"""
+    if episode_steps % chunk:
+        raise ValueError(f"the chunk ({chunk}) must divide the episode ({episode_steps} steps)")
+    windows = np.bincount(np.asarray(offsets) // chunk, minlength=episode_steps // chunk)
+    return max(1, int(windows.max()))
 
 
 class DMStates(NamedTuple):
