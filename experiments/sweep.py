@@ -1,7 +1,7 @@
 """Sweeps: ``python -m experiments.sweep CONFIG [--dry-run] [--resume] [--max-concurrent N] [--address A]``.
 
 ``CONFIG`` is a JSON or TOML file naming the grid (tasks x methods x lams x seeds) and the
-:class:`~varp_jax.config.RunConfig` fields every trial shares (``docs/readme/sweep.md`` has the
+:class:`~varp_jax.config.RunConfig` fields every trial shares (``docs/seeds.md`` has the
 format). Every trial is one run of ``experiments.run.main`` in a Ray task (Ray core; no Tune),
 written to ``<out>/<task>-<method>-lam<lam>-s<seed>``. Without a cluster address (``--address``
 or ``RAY_ADDRESS``) a local Ray is started on this machine; with one, the same command runs the
@@ -67,7 +67,7 @@ class SweepError(SystemExit):
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """A parsed sweep config (see ``docs/readme/sweep.md``)."""
+    """A parsed sweep config (see ``docs/seeds.md``)."""
 
     name: str
     tasks: tuple[str, ...]
@@ -634,7 +634,7 @@ class SweepArgs:
     """Run a sweep of experiments.run trials on Ray (local or a cluster)."""
 
     config: Annotated[str, tyro.conf.Positional]
-    """Sweep config, a .json or .toml file (docs/readme/sweep.md)."""
+    """Sweep config, a .json or .toml file (docs/seeds.md)."""
     dry_run: bool = False
     """Print the grid (and validate it) without running anything."""
     resume: bool = False

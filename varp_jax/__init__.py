@@ -17,7 +17,7 @@ first use of an environment name picks a headless GL backend). Everything not li
 * Training: :class:`RunConfig`, :func:`run_training` (``varp_jax.launch.train``; the submodule
   ``varp_jax.train`` has ``resolve`` and ``Trainer``).
 
-Extension points (no edits to the package needed; ``docs/readme/library.md`` has examples): your
+Extension points (no edits to the package needed; ``docs/library.md`` has examples): your
 own task with :func:`register` (an :class:`Env` subclass); your own labeller object and reward
 network with ``run_training(cfg, labeller=..., reward_net=...)`` (:attr:`RewardConfig.net`); your own
 goal text with ``make_vlm_labeller(..., goal=...)`` or ``goal_file=...``.

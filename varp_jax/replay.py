@@ -1,6 +1,6 @@
 """Relabellable ring replay buffer: host numpy storage + an incrementally synced device mirror.
 
-Design (chosen by ``benchmarks/bench_replay.py``, numbers in ``docs/readme/sac.md``):
+Design (chosen by ``benchmarks/bench_replay.py``, numbers in ``docs/sac.md``):
 
 * ``add`` writes into host numpy arrays only (a few µs per env step, no device dispatch);
 * ``data()`` pushes just the rows added since the last sync into device arrays with one donated,
