@@ -130,20 +130,33 @@ def test_sketch_projection_is_exact(env):
     assert err.max() < TOL_PX, f"marker errors {np.round(err, 2)}"
     assert np.linalg.norm(np.asarray(project(pts, cam.rotated_180())[0])[ok] - cents[ok], axis=-1).max() > 10
 
-    seg = _render(env, env.camera_spec, pts[:0], COLORS[:0], np.zeros(0), segmentation=True)
     m = env.mj_model
-    is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
-    body = np.where(is_geom, m.geom_bodyid[np.clip(seg[..., 0], 0, m.ngeom - 1)], -1)
     bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.track_body)
-    rows, cols = np.nonzero(body == bid)
-    assert len(rows) > 20, f"the tracked body {env.track_body} covers only {len(rows)} pixels"
+    for seed in (0, 1, 2):  # the segmentation of the tracked body alone (no other body hides it)
+        if seed:
+            env.reset(seed=seed)
+            rng = np.random.default_rng(seed)
+            for _ in range(12):
+                env.step(0.3 * rng.uniform(-1, 1, env.act_dim))
+        groups = m.geom_group.copy()
+        m.geom_group[m.geom_bodyid != bid] = 5  # a group the renderer hides by default
+        try:
+            seg = _render(env, env.camera_spec, pts[:0], COLORS[:0], np.zeros(0), segmentation=True)
+        finally:
+            m.geom_group[:] = groups
+        is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+        body = np.where(is_geom, m.geom_bodyid[np.clip(seg[..., 0], 0, m.ngeom - 1)], -1)
+        rows, cols = np.nonzero(body == bid)
+        assert len(rows) > 20, f"the tracked body {env.track_body} covers only {len(rows)} pixels"
+        assert set(np.unique(body)) == {-1, bid}
 
-    def gap(c) -> float:  # pixels from the projection to the nearest pixel of the tracked body
-        u, v = np.asarray(project(env.track_point()[None], c)[0][0])
-        return float(np.hypot(cols - u, rows - v).min())
+        def gap(c) -> float:  # pixels from the projection to the nearest pixel of the tracked body
+            u, v = np.asarray(project(env.track_point()[None], c)[0][0])
+            return float(np.hypot(cols - u, rows - v).min())  # noqa: B023 - used at once
 
-    assert gap(cam) < TOL_PX
-    assert gap(cam.rotated_180()) > 10 * TOL_PX  # the check can fail
+        cam = env.camera()
+        assert gap(cam) < TOL_PX, f"seed {seed}"
+        assert gap(cam.rotated_180()) > 10 * TOL_PX  # the check can fail
 
 
 def test_snapshot_continues_exactly():
