@@ -24,7 +24,7 @@ from benchmarks.common import exclusive, print_table, write_json
 from varp_jax import reward_model as rm
 from varp_jax import sac
 from varp_jax.config import RunConfig
-from varp_jax.mjx.envs import make_mjx_task
+from varp_jax.mjx.envs import make_mjx_task, max_resets, stagger_offsets
 from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
 
@@ -80,15 +80,20 @@ def bench_env(task, b: int, steps: int, lock: str | None = None) -> dict:
     }
 
 
-def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) -> dict:
+def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None, stagger: bool = True) -> dict:
+    """The whole loop; ``stagger``: a run's staggered episodes (the default), else the aligned batch."""
     cfg = sac.sac_preset(task.domain)
     n_upd = max(1, round(MJX["utd"] * k * b))
     st = sac.init(jax.random.key(0), task.obs_dim, task.act_dim, cfg)
     rs = rm.init(jax.random.key(1), task.obs_dim, task.act_dim, rm.RewardConfig())
     cap = (1_000_000 // b) * b
-    carry = init_carry(task, jax.random.key(2), b, cap, min(b, 64), st, rs.params)
+    T = task.max_episode_steps
+    offsets = stagger_offsets(b, T) if stagger else None
+    carry = init_carry(task, jax.random.key(2), b, cap, b if stagger else min(b, 64), st, rs.params,
+                       None if offsets is None else jnp.asarray(offsets))
     predict = Partial(rm.predict)
-    kw = dict(k_steps=k, n_updates=n_upd, seed_steps=0, phase="learned", cfg=cfg, predict=predict)
+    kw = dict(k_steps=k, n_updates=n_upd, seed_steps=0, phase="learned", cfg=cfg, predict=predict,
+              n_fresh=max_resets(offsets, k, T) if stagger else 0)
     t0 = time.perf_counter()
     carry, _ = run_chunks(task, carry, jnp.asarray(1, jnp.int32), **kw)
     jax.block_until_ready(carry.step)
@@ -101,7 +106,7 @@ def bench_loop(task, b: int, chunks: int, k: int = 50, lock: str | None = None) 
     steps = chunks * k * b
     return {
         "task": task.name,
-        "what": "loop",
+        "what": "loop" if stagger else "loop (aligned)",
         "solver": solver_of(task),
         "num_envs": b,
         "steps": steps,
@@ -118,6 +123,8 @@ def main() -> None:
     p.add_argument("--tasks", nargs="+", default=["walker", "cheetah"])
     p.add_argument("--envs", type=int, nargs="*", default=None)
     p.add_argument("--no-loop", action="store_true", help="environment steps only")
+    p.add_argument("--no-stagger", action="store_true",
+                   help="time the loop with the aligned batch (--no-mjx-stagger), not a run's staggered one")
     p.add_argument("--lock", default=None,
                    help="a lock file shared by benchmarks started side by side: they compile in "
                         "parallel and time one at a time")
@@ -138,7 +145,7 @@ def main() -> None:
             write_json(args.name, rows, full=args.full, utd=MJX["utd"])  # after each row
             if not args.no_loop:
                 rows.append(bench_loop(task, b, chunks=2 if args.full else 1, k=50 if args.full else 5,
-                                       lock=args.lock))
+                                       lock=args.lock, stagger=not args.no_stagger))
                 print_table(rows[-1:])
                 write_json(args.name, rows, full=args.full, utd=MJX["utd"])
     print_table(rows)
