@@ -178,6 +178,17 @@ def test_snapshot_continues_exactly():
     np.testing.assert_array_equal(e.reset(), f.reset())  # the env's RNG continues too
     e.close()
     f.close()
+    # the time limit's step count is restored too: Pusher (100 steps) resumed at 60 truncates at 100
+    p = make_env("gym:Pusher-v5", width=64, height=64)
+    p.reset(seed=0)
+    for _ in range(60):
+        p.step(np.zeros(7))
+    q = make_env("gym:Pusher-v5", width=64, height=64)
+    q.set_state(p.get_state())
+    ends = [q.step(np.zeros(7))[3] for _ in range(40)]
+    assert ends == [False] * 39 + [True]
+    p.close()
+    q.close()
 
 
 def track_foot(**kw: Any):  # top level: picklable for the spawned pool workers
