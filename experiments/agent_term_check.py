@@ -8,7 +8,8 @@ disc). Every method runs the same preference schedule as ``tests/test_learning.p
 (30k steps, oracle labels, 200 labels in sessions of 20 every 1,000 steps, ``--small`` networks), all seeds
 in one process; the forms add the agent term at the lam that ``scripts/agent_term_diag.py`` chose for them
 (``--choice``; ``--lam`` overrides it for every form). For each method it reports the final return (the mean
-of the last three evaluations of a seed) and the success rate of the last evaluation: mean over seeds,
+of the last three evaluations of a seed), the success rate of the last evaluation, the learned reward per
+step of the last training episodes and the reward model's misalignment: mean over seeds,
 a 95 % interval (t-distribution) and the spread, in ``summary.json`` and ``table.md`` under ``--out``.
 """
 
@@ -67,24 +68,31 @@ def run_method(name: str, form: str, lam: float, seeds: list[int], out: Path, **
                              agent_term=form, seeds=",".join(map(str, seeds)), **{**SCHEDULE, **overrides})
     t0 = time.time()
     main(cfg)
-    finals, success = [], []
+    finals, success, learned, misalignment = [], [], [], []
     for s in seeds:
         rows = [json.loads(x) for x in (out / name / f"s{s}" / "eval.jsonl").read_text().splitlines()]
         finals.append(float(np.mean([r["eval_return"] for r in rows[-3:]])))
         success.append(float(rows[-1].get("eval_success", float("nan"))))
+        last = [json.loads(x) for x in (out / name / f"s{s}" / "metrics.jsonl").read_text().splitlines()][-1]
+        learned.append(float(last["learned_return"]) / CheckPointMass.max_episode_steps)
+        misalignment.append(float(last.get("misalignment", float("nan"))))
     m, hw, sd = interval(finals)
     ms, hws, _ = interval(success)
     return dict(method=name, form=form if lam > 0 else None, lam=lam, seeds=seeds, final_return=finals,
                 return_mean=m, return_ci95=hw, return_sd=sd, success=success, success_mean=ms,
-                success_ci95=hws, steps=int(rows[-1]["step"]), wall_s=round(time.time() - t0, 1))
+                success_ci95=hws, learned_per_step=learned, learned_per_step_mean=float(np.mean(learned)),
+                misalignment=misalignment, misalignment_mean=float(np.mean(misalignment)),
+                steps=int(rows[-1]["step"]), wall_s=round(time.time() - t0, 1))
 
 
 def table(rows: list[dict]) -> str:
     lines = ["| method | lam | final return: mean ± 95 % CI (sd) | success, last eval: mean ± 95 % CI | "
-             "seeds | steps |", "|---|---|---|---|---|---|"]
+             "learned reward per step, last training episodes | misalignment | seeds | steps |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['lam']:g} | {r['return_mean']:.1f} ± {r['return_ci95']:.1f} "
                      f"({r['return_sd']:.1f}) | {r['success_mean']:.2f} ± {r['success_ci95']:.2f} | "
+                     f"{r['learned_per_step_mean']:.3f} | {r['misalignment_mean']:.2f} | "
                      f"{len(r['seeds'])} | {r['steps']:,} |")
     return "\n".join(lines) + "\n"
 
