@@ -84,10 +84,13 @@ class Resolved:
 
 
 def _sac_config(task: str, fam: str) -> sac.SACConfig:
-    """SAC preset: MetaWorld's for MetaWorld and custom tasks; the domain's for dm_control, and for a
-    domain without its own preset (e.g. ``hopper-hop``) B-Pref's DMC settings with walker's lr."""
+    """SAC preset: MetaWorld's for MetaWorld and custom tasks, walker's for gymnasium tasks; the domain's
+    for dm_control, and for a domain without its own preset (e.g. ``hopper-hop``) B-Pref's DMC settings
+    with walker's lr."""
     if fam == "custom":
         return sac.SACConfig.metaworld()
+    if fam == "gym":  # gymnasium MuJoCo tasks: locomotion-sized, as dm_control's
+        return sac.SACConfig.dmc("walker")
     if fam == "metaworld":
         return sac.sac_preset(task)
     try:
@@ -155,7 +158,7 @@ def resolve(cfg: RunConfig) -> Resolved:
     if cfg.async_eval and cfg.backend != "mjx" and not host_actor:
         raise ValueError("--async-eval evaluates the host actor's copy of the policy: add --host-actor")
     tag = "-mjx" if cfg.backend == "mjx" else ""
-    out = cfg.out or f"runs/{task}-{cfg.method}{tag}-s{cfg.seed}"
+    out = cfg.out or f"runs/{task.replace(':', '_').replace('/', '_')}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
                     steps=pick(cfg.steps, "steps"), num_envs=num_envs,
                     seed_steps=seed_steps, unsup_steps=unsup, images=images,
