@@ -41,6 +41,16 @@ class RewardConfig:
     """Max passes over the preference buffer per feedback session (B-Pref ``reward_update``)."""
     early_stop_acc: float = 0.97
     """Stop the epochs early once the ensemble's training accuracy exceeds this (B-Pref: 0.97)."""
+    session_minibatches: int | None = None
+    """A fixed reward-training budget per feedback session: :func:`train` runs exactly this many
+    minibatch steps (``batch_size`` pairs per member, drawn by cycling a per-member permutation of
+    the labelled pairs), however many pairs are labelled, so a session's cost stays constant as
+    labels accumulate. ``epochs`` is then unused. ``None``: B-Pref's epochs (at most ``epochs``
+    passes over all pairs, early stop at ``early_stop_acc``)."""
+    session_stop_window: int | None = None
+    """With ``session_minibatches``: stop before the budget is spent once the training accuracy of
+    the last this-many minibatches exceeds ``early_stop_acc`` (B-Pref's early stop, checked after
+    every minibatch instead of every epoch). ``None``: exactly ``session_minibatches`` steps."""
     lam: float = 0.01
     """Weight of the agent term L_agent. The paper gives no value; 0 reproduces PEBBLE exactly."""
     agent_term: AgentTerm = "paper"
@@ -301,9 +311,60 @@ def update(state: RewardState, pref_batch: PrefBatch, policy_batch: Segments | N
     return _step(state, prefs_e, pol_e, cfg)
 
 
+REPORT_WINDOW = 10
+"""Minibatches whose accuracy and loss a fixed-budget session reports (when no stop window is set)."""
+
+
+def _train_budget(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
+                  key: jax.Array, cfg: RewardConfig) -> tuple[RewardState, dict]:
+    """``cfg.session_minibatches`` steps (fewer with ``cfg.session_stop_window``): step ``j`` gives
+    member ``i`` the pairs at positions ``j * bs .. j * bs + bs - 1`` (mod ``n_valid``) of its own
+    permutation of the labelled pairs, so every pair is seen once per pass and passes follow each
+    other without a gap; when fewer than ``bs`` pairs are labelled each step holds each pair once."""
+    n_pad = prefs.label.shape[0]
+    e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
+    steps, m = int(cfg.session_minibatches), cfg.agent_num_segments
+    win = REPORT_WINDOW if cfg.session_stop_window is None else int(cfg.session_stop_window)
+    key, kp, kq = jax.random.split(key, 3)
+    valid = jnp.arange(n_pad) < n_valid
+    perm = jnp.argsort(jnp.where(valid[None], jax.random.uniform(kp, (e, n_pad)), 2.0), axis=-1)
+    w = (jnp.arange(bs) < n_valid).astype(prefs.weight.dtype)  # duplicates when n_valid < bs
+    pol_idx = None if policy is None else jax.random.randint(kq, (steps, e, m), 0, policy.obs.shape[0])
+
+    def body(carry):
+        state, j, ring = carry
+        pos = (j * bs + jnp.arange(bs)) % n_valid
+        prefs_e = prefs.pairs(perm[:, pos])
+        prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None])
+        pol_e = None if policy is None else jax.tree.map(lambda x: x[pol_idx[j]], policy)
+        state, mt = _step(state, prefs_e, pol_e, cfg)
+        row = jnp.stack([jnp.sum(mt["correct"]), jnp.sum(mt["n_hard"]), jnp.sum(mt["loss"]) / e])
+        return state, j + 1, ring.at[j % win].set(row.astype(jnp.float32))
+
+    def window_acc(ring):
+        return jnp.sum(ring[:, 0]) / jnp.maximum(jnp.sum(ring[:, 1]), 1)
+
+    def cond(carry):
+        _, j, ring = carry
+        go = j < steps
+        if cfg.session_stop_window is not None:  # a full window first, as B-Pref checks whole epochs
+            go &= (j < win) | (window_acc(ring) <= cfg.early_stop_acc)
+        return go
+
+    ring = jnp.zeros((win, 3), jnp.float32)
+    state, j, ring = jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.int32), ring))
+    filled = jnp.minimum(j, win)
+    loss = jnp.sum(ring[:, 2]) / jnp.maximum(filled, 1)
+    passes = j * jnp.minimum(bs, n_valid) / n_valid.astype(jnp.float32)
+    return state, {"minibatches": j, "epochs": passes,
+                   "train_acc": window_acc(ring), "loss": loss}
+
+
 @partial(jax.jit, static_argnames=("cfg",))
 def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
            key: jax.Array, cfg: RewardConfig, epochs: jax.Array) -> tuple[RewardState, dict]:
+    if cfg.session_minibatches is not None:
+        return _train_budget(state, prefs, n_valid, policy, key, cfg)
     n_pad = prefs.label.shape[0]
     e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
     nb_max = -(-n_pad // bs)
@@ -373,9 +434,23 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
     pairs (host or device) and are padded to a power of two (weight 0) so recompiles happen only
     log2(N) times. ``n_valid=n``: already padded (the first ``n`` pairs are real), as
     :meth:`varp_jax.preferences.PreferenceBuffer.device_arrays` gives them; nothing is copied.
-    Returns the new state and ``{"epochs", "train_acc", "loss"}`` (last epoch)."""
+    Returns the new state and ``{"epochs", "train_acc", "loss"}`` (last epoch).
+
+    With ``cfg.session_minibatches = N`` it runs a fixed budget instead (``epochs`` unused): exactly
+    ``N`` minibatch steps (fewer only with ``cfg.session_stop_window``), each member's minibatches
+    cut in turn from its own permutation of the labelled pairs and cycled, so the cost does not
+    depend on how many pairs are labelled (one program per padded buffer size, as above). It returns
+    ``{"minibatches", "epochs"`` (passes over the pairs, fractional)``, "train_acc", "loss"}``, the
+    last two over the last ``session_stop_window`` (or :data:`REPORT_WINDOW`) minibatches."""
+    if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
+        raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
+    if cfg.session_stop_window is not None and cfg.session_stop_window < 1:
+        raise ValueError(f"session_stop_window must be >= 1 or None, got {cfg.session_stop_window}")
     n = int(np.shape(pref_buffer_arrays.label)[0]) if n_valid is None else int(n_valid)
     if n == 0:
+        if cfg.session_minibatches is not None:
+            return state, {"minibatches": 0, "epochs": 0.0, "train_acc": float("nan"),
+                           "loss": float("nan")}
         return state, {"epochs": 0, "train_acc": float("nan"), "loss": float("nan")}
     if n_valid is None:
         n_pad = pad_size(n)
