@@ -65,6 +65,11 @@ class RunConfig:
     reward_epochs: int | None = None
     """Most reward-model epochs per feedback session (B-Pref reward_update; training stops earlier
     once its accuracy exceeds 0.97). None: preset (MetaWorld 10, DMC 50, --small 3)."""
+    reward_minibatches: int | None = None
+    """A fixed reward-training budget: every feedback session runs exactly this many minibatch steps
+    (each member's minibatches cut in turn from its own shuffle of all labelled pairs), so its cost
+    stays constant as labels accumulate; --reward-epochs is then unused. None: B-Pref's epochs
+    (docs/reward.md). Its effect on learning is not yet measured."""
     reward_dtype: Literal["float32", "bfloat16"] = "float32"
     """Compute dtype of the reward model's layers in training, relabelling and metrics (parameters and
     segment sums stay float32). bfloat16 is meant for the GPU, where whole-episode reward training is

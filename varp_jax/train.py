@@ -115,9 +115,12 @@ def resolve(cfg: RunConfig) -> Resolved:
         raise ValueError(f"--labeller vlm needs a VLM method (varp, rlvlmf, vlm-score), not {cfg.method!r}")
     if cfg.reward_epochs is not None and cfg.reward_epochs < 1:
         raise ValueError(f"--reward-epochs must be >= 1, got {cfg.reward_epochs}")
+    if cfg.reward_minibatches is not None and cfg.reward_minibatches < 1:
+        raise ValueError(f"--reward-minibatches must be >= 1, got {cfg.reward_minibatches}")
     images = p["images"] if labeller == "vlm" else None
     sac_cfg = _sac_config(task, fam)
-    r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"), agent_term=cfg.agent_term)
+    r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"), agent_term=cfg.agent_term,
+                            session_minibatches=cfg.reward_minibatches)
     if cfg.small:
         sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
         r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
