@@ -34,6 +34,15 @@ def check(cfg: RunConfig):
         raise SystemExit(f"error: --labeller vlm needs an API key in the environment variable "
                          f"{cfg.api_key_env} (set it, or name another with --api-key-env); "
                          f"or run offline with --labeller scripted (ground-truth preferences).")
+    if r.labeller == "vlm":
+        from varp_jax.labelling.prompts import UnknownTaskError as NoGoalText
+        from varp_jax.labelling.prompts import load_goal
+
+        try:
+            load_goal(r.task, cfg.goal, cfg.goal_file)
+        except (NoGoalText, OSError, ValueError) as e:
+            raise SystemExit(f"error: {e}; give the task's goal text with --goal TEXT or --goal-file PATH"
+                             ) from None
     out = Path(r.out)
     if (out / "config.json").exists() and not cfg.resume:
         raise SystemExit(f"error: {out} already holds a run; pass --resume to continue it or choose "

@@ -25,7 +25,7 @@ import tyro
 from experiments import run as run_cli
 from varp_jax import run_io
 from varp_jax.config import RunConfig
-from varp_jax.run_io import Checkpointer, NonFiniteError
+from varp_jax.run_io import Checkpointer, NonFiniteError, make_labeller
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 3000  # also sizes the replay buffer: keep it equal in every in-process run (shared compiles)
@@ -313,6 +313,25 @@ def test_vlm_labeller_needs_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     # auto falls back to the scripted teacher without a key (no error)
     r = run_cli.check(small_cfg(tmp_path / "x", "varp", labeller="auto", api_key_env="VARP_TEST_NO_SUCH_KEY"))
     assert r.labeller == "scripted"
+
+
+def test_vlm_labeller_of_a_task_without_goal_text_needs_goal(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A gymnasium task has no goal file: --labeller vlm is refused before any work unless --goal or
+    --goal-file gives the prompt's goal text, which then reaches the labeller's prompt."""
+    monkeypatch.setenv("VARP_TEST_KEY", "x")
+    kw = dict(task="gym:Hopper-v5", method="varp", labeller="vlm", api_key_env="VARP_TEST_KEY", small=True,
+              out=str(tmp_path / "g"))
+    with pytest.raises(SystemExit, match=r"no VLM goal text for task 'gym:Hopper-v5'.*--goal TEXT or "
+                                         r"--goal-file"):
+        run_cli.check(RunConfig(**kw))
+    r = run_cli.check(RunConfig(**kw, goal="Hop forward as fast as possible without falling."))
+    lab = make_labeller(r, tmp_path / "g")
+    assert "Hop forward as fast as possible" in lab.goal
+    goal = tmp_path / "goal.txt"
+    goal.write_text("Hop forward.\n")
+    r = run_cli.check(RunConfig(**kw, goal_file=str(goal)))
+    assert make_labeller(r, tmp_path / "g").goal == "Hop forward."
 
 
 def test_out_dir_with_another_run_is_refused(tmp_path: Path) -> None:

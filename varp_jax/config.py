@@ -124,6 +124,11 @@ class RunConfig:
     """Base URL of an OpenAI-compatible endpoint (vLLM, Ollama, Gemini); None: OpenAI."""
     api_key_env: str = "OPENAI_API_KEY"
     """Environment variable that holds the API key (the key is never printed or stored)."""
+    goal: str | None = None
+    """The task's goal text in the VLM's prompt (e.g. for a gym:<env_id> or registered task). None: the
+    task's own file, varp_jax/labelling/prompts/goals/<task>.txt."""
+    goal_file: str | None = None
+    """A text file holding the goal text (instead of --goal)."""
     max_cost_usd: float = 5.0
     """Stop querying the VLM once this much has been spent (training goes on with the labels it has)."""
     max_queries: int | None = None

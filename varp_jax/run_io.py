@@ -317,7 +317,8 @@ def make_labeller(r: Any, out: Path):
 
         cfg = VLMConfig(model=r.run.vlm_model, base_url=r.run.vlm_base_url, api_key_env=r.run.api_key_env,
                         max_cost_usd=r.run.max_cost_usd, max_queries=r.run.max_queries)
-        return make_vlm_labeller(r.labeller_kind, r.images, r.task, cfg, run_dir=out)
+        return make_vlm_labeller(r.labeller_kind, r.images, r.task, cfg, run_dir=out, goal=r.run.goal,
+                                 goal_file=r.run.goal_file)
     from varp_jax.labelling.scripted import make_teacher
 
     kind = "oracle" if r.labeller == "scripted" else r.labeller
