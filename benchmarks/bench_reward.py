@@ -2,8 +2,10 @@
 feedback session costs to hand the preference buffer to ``reward_model.train`` (time and peak host
 memory, the whole buffer padded and uploaded vs the incremental device copy).
 
-``python -m benchmarks.bench_reward [--full]``. Default sizes are small (CPU friendly); ``--full``
-uses the B-Pref preset net (3 x 256) at 1M-transition relabels. Prints a table and writes JSON.
+``python -m benchmarks.bench_reward [--full]``; ``--budget N``: only the cost of one feedback
+session's reward training at 1k/4k/8k labels, B-Pref's epochs against ``N`` minibatches.
+Default sizes are small (CPU friendly); ``--full`` uses the B-Pref preset net (3 x 256) at
+1M-transition relabels. Prints a table and writes JSON.
 Also reports the loss/gradient scale of L_VLM for 50- vs 500-step segments, with and without
 length normalisation. Never asserts a time.
 """
@@ -161,6 +163,58 @@ def bench_table(sessions: int, t: int = 500, per_session: int = 50, new_eps: int
              "MB": 2 * len(buf) * row_bytes / 2**20, "add_s": float("nan")}]
 
 
+def _budget_child(n_pairs: int, t: int, hidden: tuple[int, ...], budget: int | None, epochs: int,
+                  repeats: int, q: mp.Queue) -> None:
+    """In a fresh process: one feedback session's ``rm.train`` over ``n_pairs`` labelled pairs of
+    ``t``-step segments already on the device (the trainer's padded table, ``n_valid``), VARP's agent
+    term on, labels from a linear true return (learnable, so B-Pref's early stop can fire). Best of
+    ``repeats`` sessions from the same state after one warm-up session (the compile)."""
+    obs, act = 39, 4  # soccer
+    rng = np.random.default_rng(0)
+    n_pad = rm.pad_size(n_pairs)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    oa, ob = f(n_pad, t, obs), f(n_pad, t, obs)
+    w_true = f(obs)
+    y = ((ob @ w_true).sum(-1) > (oa @ w_true).sum(-1)).astype(np.float32)
+    m = np.ones((n_pad, t), np.float32)
+    table = rm.as_table(rm.PrefBatch(*(jnp.asarray(x) for x in (
+        oa, f(n_pad, t, act), m, ob, f(n_pad, t, act), m, y, np.ones(n_pad, np.float32)))))
+    cfg = rm.RewardConfig(hidden=hidden, session_minibatches=budget)
+    pol = rm.Segments(jnp.asarray(f(256, 50, obs)), jnp.asarray(f(256, 50, act)), jnp.ones((256, 50)))
+    state = rm.init(jax.random.key(0), obs, act, cfg)
+    info: dict = {}
+
+    def session():
+        out, i = rm.train(state, table, pol, jax.random.key(1), cfg, epochs=epochs, n_valid=n_pairs)
+        jax.block_until_ready(out.params)
+        info.update(steps=int(out.step), epochs=float(i["epochs"]), train_acc=float(i["train_acc"]))
+
+    t0 = time.perf_counter()
+    session()
+    first = time.perf_counter() - t0
+    sec = timeit(session, repeats=repeats, warmup=0)
+    q.put({"training": "epochs (B-Pref)" if budget is None else f"{budget} minibatches",
+           "labels": n_pairs, "T": t, "s_per_session": sec, "steps": info["steps"],
+           "ms_per_step": 1e3 * sec / max(info["steps"], 1), "epochs_run": info["epochs"],
+           "train_acc": info["train_acc"], "first_session_s(compile)": first})
+
+
+def bench_budget(sizes=(1000, 4000, 8000), t: int = 50, hidden=(64, 64), budget: int = 200,
+                 epochs: int = 10, repeats: int = 1) -> list[dict]:
+    """A feedback session's reward training as labels accumulate: B-Pref's epochs (MetaWorld's
+    ``reward_epochs = 10``, early stop at 97%) against a fixed budget of ``budget`` minibatches
+    (``--reward-minibatches``), batch 128, ensemble 3. Each row in its own process."""
+    rows, ctx = [], mp.get_context("spawn")
+    for n in sizes:
+        for b in (None, budget):
+            q = ctx.Queue()
+            p = ctx.Process(target=_budget_child, args=(n, t, tuple(hidden), b, epochs, repeats, q))
+            p.start()
+            rows.append(q.get())
+            p.join()
+    return rows
+
+
 def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> list[dict]:
     """L_VLM and its gradient norm at init (one member) vs segment length, plain vs normalised."""
     rows, rng = [], np.random.default_rng(2)
@@ -184,7 +238,17 @@ def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> li
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--full", action="store_true", help="preset net 3x256, 1M relabel")
+    ap.add_argument("--budget", type=int, default=None, metavar="N",
+                    help="only the session-training study: B-Pref's epochs vs N minibatches a session "
+                         "at 1k/4k/8k labels of 50-step segments (64x64 net; 3x256 with --full)")
     args = ap.parse_args()
+    if args.budget is not None:
+        hidden = rm.RewardConfig().hidden if args.full else (64, 64)
+        rows = bench_budget(hidden=hidden, budget=args.budget)
+        print_table(rows, f"reward training per feedback session, hidden {hidden}, {jax.default_backend()}")
+        write_json("bench_reward_budget" + ("_full" if args.full else ""), rows,
+                   config={"hidden": hidden, "ensemble": 3, "batch": 128, "budget": args.budget})
+        return
     preset = rm.RewardConfig()
     cfg = preset if args.full else rm.RewardConfig(hidden=(64, 64))
     sizes = (100_000, 1_000_000) if args.full else (100_000,)
