@@ -466,6 +466,7 @@ def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp
 
 
 SEED_RTOL = 1e-4  # see test_mjx_seeds_vmapped_equal_lone_runs
+VMAP_ATOL = 0.0  # see test_vmapped_chunks_equal_the_lone_program
 
 
 def _close_rows(a: list[dict], b: list[dict], rtol: float) -> None:
@@ -511,3 +512,42 @@ def test_mjx_seeds_vmapped_equal_lone_runs(mjx_run, tmp_path, monkeypatch):
     before = {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")}
     run_cli.main(_cfg(out, seeds="0,1", resume=True))
     assert {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")} == before
+
+
+def test_vmapped_chunks_equal_the_lone_program(tmp_path):
+    """The device program itself: 10 chunks (2,000 env steps, the SAC updates from the second chunk
+    on, in the entropy phase, then 5 in the learned-reward phase) of seed 0 run alone and as row 0
+    of a 2-seed vmapped batch give the same carry, leaf by leaf, to VMAP_ATOL (see the docs for
+    what was measured)."""
+    from varp_jax.train import resolve
+
+    ts = [mjx_loop.MJXTrainer(resolve(_cfg(tmp_path / f"s{s}", seed=s))) for s in (0, 1)]
+    try:
+        t = ts[0]
+        kw = dict(k_steps=t.k_steps, n_updates=t.n_updates, seed_steps=t.r.seed_steps, cfg=t.r.sac,
+                  predict=t._predict_static, n_fresh=t.n_fresh)
+        copy = lambda c: jax.tree.map(jnp.copy, c)
+        alone = copy(ts[0].carry)
+        batch = mjx_loop.stack_seeds([copy(x.carry) for x in ts])
+        for phase, n in (("entropy", 5), ("learned", 5)):
+            alone, _ = mjx_loop.run_chunks(t.task, alone, jnp.asarray(n, jnp.int32), phase=phase, **kw)
+            batch, _ = mjx_loop.run_chunks(t.task, batch, jnp.asarray(n, jnp.int32), phase=phase, seeds=True,
+                                           **kw)
+        row = mjx_loop.seed_of(batch, 0)
+        worst = 0.0
+        for (path, x), (_, y) in zip(jax.tree_util.tree_flatten_with_path(alone)[0],
+                                     jax.tree_util.tree_flatten_with_path(row)[0], strict=True):
+            x, y = np.asarray(x), np.asarray(y)
+            assert x.shape == y.shape, jax.tree_util.keystr(path)
+            if x.size and np.issubdtype(x.dtype, np.floating):
+                worst = max(worst, float(np.max(np.abs(x - y))))
+            else:
+                np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
+        print(f"vmapped vs alone, largest difference of a float leaf: {worst:.3g}")
+        assert worst <= VMAP_ATOL
+        assert int(row.step) == 10 * t.k_steps * t.r.num_envs
+        other = mjx_loop.seed_of(batch, 1)
+        assert not np.allclose(np.asarray(other.ring.obs), np.asarray(row.ring.obs))  # seed 1 is its own
+    finally:
+        for x in ts:
+            x.close()
