@@ -147,7 +147,7 @@ class RunConfig:
     ``j * T // B`` of its first episode (truncated there, as a time limit; it is not stored for
     preferences), so episode ends are spread evenly over time and every feedback session sees
     episodes that ended since the last one. ``--no-mjx-stagger``: every environment of the batch
-    starts and ends its episodes together (the behaviour before 12-21)."""
+    starts and ends its episodes together (the behaviour before 12-20)."""
     mjx_eval: Literal["host", "device"] = "host"
     """MJX backend: where evaluations run. host: in dm_control on the CPU (the CPU backend's evaluation
     pool and a host copy of the policy: the reference simulator, the CPU backend's own numbers, and
