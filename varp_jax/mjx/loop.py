@@ -559,7 +559,7 @@ class MJXTrainer(Trainer):
         """The ring keeps the capacity it was created with (``--steps`` may grow on ``--resume``)."""
         if "stagger" not in host:
             raise ValueError(f"{self.out / 'checkpoints'} was written before the MJX episode buffers held "
-                             f"two slots per environment (12-21); it cannot be resumed by this version")
+                             f"two slots per environment (12-20); it cannot be resumed by this version")
         if bool(host["stagger"]) != self.stagger:
             flag = "--mjx-stagger" if host["stagger"] else "--no-mjx-stagger"
             raise ValueError(f"{self.out} was started with {flag}; resume it with the same flag")
@@ -612,11 +612,12 @@ class MJXTrainer(Trainer):
         staggering (it started at a control step past 0) is not stored: compared with whole episodes
         its return would only say that it is shorter, and a window of it is no different from one
         of a whole episode only while it is as long as the window (documented in docs/mjx.md)."""
-        ep = self._part("ep")
-        count = np.asarray(ep.count, np.int64)
+        shared = (self._carry if self._batch is None else self._batch.carry).ep  # counters: no seed axis
+        count = np.asarray(shared.count, np.int64)
         new = np.flatnonzero(count > self._seen)
         if not len(new):
             return
+        ep = self._part("ep")
         if np.any(count - self._seen > 1):
             raise RuntimeError("an environment finished two episodes in one device call (the call is "
                                "longer than an episode)")
