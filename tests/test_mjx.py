@@ -513,8 +513,9 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
     """The device program itself, from a new run's carry: one chunk (the 200 seed steps of random
     actions, then 12 SAC updates) of seed 0 alone and as row 0 of a 2-seed vmapped batch. The
     environments, ring and episode buffers are equal bit for bit; the SAC state to VMAP_ATOL
-    (measured on this CPU: 1.2e-7 for SAC on the true reward), because under vmap XLA batches the
-    updates' matrix products and reductions, which round differently in the last bits. In the
+    (measured on this CPU: 1.2e-7 on the true reward, 2.1e-7 on the entropy reward), because
+    under vmap XLA batches the updates' matrix products and reductions, which round differently in
+    the last bits. In the
     entropy phase the k-NN reward of the ring differs by rounding too (its scale, the std of
     near-zero distances early in a run, magnifies it), and SAC learns from it."""
     from varp_jax.train import resolve
@@ -526,7 +527,7 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
                   predict=t._predict_static, n_fresh=t.n_fresh)
         copy = lambda c: jax.tree.map(jnp.copy, c)
         one = jnp.asarray(1, jnp.int32)
-        for phase, sac_atol, reward_rtol in (("true", VMAP_ATOL, 0.0), ("entropy", 1e-4, 1e-3)):
+        for phase, sac_atol, reward_rtol in (("true", VMAP_ATOL, 0.0), ("entropy", VMAP_ATOL, 1e-3)):
             alone, _ = mjx_loop.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
             batch = mjx_loop.stack_seeds([copy(x.carry) for x in ts])
             batch, _ = mjx_loop.run_chunks(t.task, batch, one, phase=phase, seeds=True, **kw)
