@@ -42,7 +42,7 @@ class RunConfig:
     seeds: str | None = None
     """Several seeds in one process, e.g. "0,1,2,3,4": one pool with every seed's environments, the
     learners stacked on a seed axis and updated with jax.vmap; one run directory per seed. With
-    --backend mjx the seeds run one after another (one seed's batch already fills the device)."""
+    --backend mjx the seeds' whole device loops run as one vmapped program (docs/mjx.md)."""
     out: str | None = None
     """Run directory. None: runs/<task>-<method>-s<seed>."""
     resume: bool = False
