@@ -64,3 +64,28 @@ def test_pebble_with_oracle_labels_learns_the_point_mass(tmp_path: Path) -> None
     print(f"random {random_ret:.1f}, PEBBLE (mean of the last 3 evals, 5 seeds) {learned:.1f}")
     assert random_ret < -30
     assert learned > random_ret + 8
+
+
+@pytest.mark.slow
+def test_agent_term_forms_on_the_point_mass(tmp_path: Path) -> None:
+    """``experiments.agent_term_check``: PEBBLE and each agent-term form at the lam the diagnostic chose
+    (``results/agent_term_diag/choice.json``), 5 seeds, 30k steps, about 10 minutes on 2 cores.
+    Measured (``results/agent_term_pointmass/``): final return PEBBLE -19.5 ± 4.9, paper -33.2 ± 37.4,
+    penalise -32.6 ± 37.0, relative -34.4 ± 36.5 (one seed of every form ends near -86); medians -17.2,
+    -23.6, -22.3, -23.0; learned reward per step 0.04-0.08 (the tanh ceiling is 1)."""
+    from experiments.agent_term_check import main
+
+    rows = {r["method"]: r for r in main(["--out", str(tmp_path / "out"), "--runs", str(tmp_path / "runs")])}
+    assert set(rows) == {"pebble", "paper", "penalise", "relative"}
+    random_ret = _random_return()
+    peb = rows["pebble"]
+    for name, r in rows.items():
+        assert r["steps"] == 30_000 and len(r["final_return"]) == 5, name
+        # at the chosen lam no form drives the learned reward to the tanh ceiling
+        assert r["learned_per_step_mean"] < 0.5, (name, r["learned_per_step_mean"])
+        # most seeds of every method learn: the median clears a random policy's return by 8
+        assert float(np.median(r["final_return"])) > random_ret + 8, (name, r["final_return"])
+        # and no form is told apart from PEBBLE: the means lie within the two 95 % intervals
+        gap = abs(r["return_mean"] - peb["return_mean"])
+        assert name == "pebble" or gap < r["return_ci95"] + peb["return_ci95"], (name, gap)
+    assert (tmp_path / "out" / "table.md").is_file()
