@@ -129,3 +129,14 @@ def test_reward_minibatches_flag_reaches_the_reward_config():
     assert r.reward.session_minibatches == 200 and r.reward_epochs == 10
     with pytest.raises(ValueError, match="reward-minibatches"):
         resolve(RunConfig(task="soccer", method="varp", reward_minibatches=0))
+
+
+def test_reward_budget_check_refuses_an_empty_budget(tmp_path) -> None:
+    """The point-mass learning check of the budget refuses a budget of 0 before it trains anything."""
+    import pytest
+
+    from experiments.reward_budget_check import main
+
+    with pytest.raises(SystemExit, match="--minibatches must be >= 1"):
+        main(["--minibatches", "0", "--out", str(tmp_path / "o"), "--runs", str(tmp_path / "r")])
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
