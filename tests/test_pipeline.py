@@ -151,6 +151,62 @@ def test_log_frequency_does_not_change_the_run(run_method, tmp_path: Path) -> No
         read_jsonl(out_b / "eval.jsonl")[-1]["eval_return"], rel=1e-4)
 
 
+# ---------------------------------------------------------------------------------------------- recorded runs
+DATA = Path(__file__).resolve().parent / "data"  # written by tests/data/record_small_runs.py
+
+
+def clock_free(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` without the keys that measure wall-clock time (``time``, ``steps_per_s``, ``time_*``)."""
+    return {k: v for k, v in row.items() if k not in ("time", "steps_per_s") and not k.startswith("time_")}
+
+
+def rows_of(out: Path, **tag: Any) -> list[dict[str, Any]]:
+    """The metrics then evaluation rows of the run in ``out``, without their clocks, tagged."""
+    return [{**tag, "kind": kind, **clock_free(r)} for kind in ("metrics", "eval")
+            for r in run_io.read_jsonl(out / f"{kind}.jsonl")]
+
+
+def assert_same_rows(got: list[dict[str, Any]], want: list[dict[str, Any]]) -> None:
+    """The same rows with the same keys: ints, strings and flags exactly, floats to 1e-6 relative
+    (the runs are bit-identical from process to process on one machine; the tolerance only absorbs
+    another CPU's last bits)."""
+    assert [(r["kind"], r["step"]) for r in got] == [(r["kind"], r["step"]) for r in want]
+    for g, w in zip(got, want, strict=True):
+        assert set(g) == set(w), (w["kind"], w["step"], set(g) ^ set(w))
+        for k, v in w.items():
+            if isinstance(v, float):
+                assert g[k] == pytest.approx(v, rel=1e-6, abs=1e-12), (w["kind"], w["step"], k)
+            else:
+                assert g[k] == v and type(g[k]) is type(v), (w["kind"], w["step"], k)
+
+
+@pytest.mark.parametrize("method", ("pebble", "varp"))
+def test_a_small_run_gives_the_recorded_rows(run_method, method: str) -> None:
+    """The rows of a ``--small`` run are those recorded before ``varp_jax/train.py`` became a package
+    (the same seed, scripted teacher, CPU): the layout changed, the run did not."""
+    want = [r for r in run_io.read_jsonl(DATA / "small_runs.jsonl") if r["method"] == method]
+    assert {r["kind"] for r in want} == {"metrics", "eval"} and any("loss" in r for r in want)
+    out, _ = run_method(method)
+    assert_same_rows(rows_of(out, method=method), want)
+
+
+def test_a_checkpoint_of_an_earlier_version_resumes(tmp_path: Path) -> None:
+    """A run directory left at its step-2,000 checkpoint by the code before the package split (after the
+    first feedback session) resumes, finishes, and writes the rows that the uninterrupted run wrote."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(DATA / "old_checkpoint", out)
+    labels = (out / "labels.jsonl").read_text()
+    summary = run_cli.main(small_cfg(out, "varp", steps=2500, checkpoint_every=2000, resume=True))
+    assert summary["steps"] == 2500 and summary["labels_used"] > 0
+    events = [(e["step"], e["event"]) for e in read_jsonl(out / "events.jsonl")]
+    assert (2000, "resumed") in events and (2000, "episodes_restored") in events
+    assert (out / "checkpoints" / "LATEST").read_text().strip() == "step_000002500"
+    assert_same_rows(rows_of(out), run_io.read_jsonl(DATA / "old_checkpoint_rows.jsonl"))
+    assert (out / "labels.jsonl").read_text() == labels  # its labels were re-used, none asked again
+
+
 # ---------------------------------------------------------------------------------------------- resume
 def test_resume_after_sigkill(tmp_path: Path) -> None:
     out = tmp_path / "run"
