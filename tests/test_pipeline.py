@@ -25,7 +25,8 @@ import tyro
 from experiments import run as run_cli
 from varp_jax import run_io
 from varp_jax.config import RunConfig
-from varp_jax.run_io import Checkpointer, NonFiniteError, make_labeller
+from varp_jax.labelling.factory import make_labeller
+from varp_jax.run_io import Checkpointer, NonFiniteError
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 3000  # also sizes the replay buffer: keep it equal in every in-process run (shared compiles)
@@ -246,7 +247,7 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     from varp_jax import train
 
     asked: list[int] = []
-    real_make = run_io.make_labeller
+    real_make = make_labeller
 
     def counting_make(r: Any, o: Path) -> Any:
         teacher = real_make(r, o)

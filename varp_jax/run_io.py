@@ -1,4 +1,5 @@
-"""What a run writes: checkpoints (orbax, atomic), metrics (JSON lines + TensorBoard), labels.
+"""What a run writes: checkpoints (orbax, atomic), metrics (JSON lines + TensorBoard), and the run
+directory's lock (the labels a run stores: :mod:`varp_jax.labelling.cache`).
 
 Checkpoints: ``checkpoints/step_<N>/`` holds ``jax/`` (orbax: SAC and reward-model parameters,
 optimiser states, the PRNG key) and ``host.pkl`` (replay buffer, preference buffer, episode
@@ -14,7 +15,6 @@ A run directory is written by one process at a time: :func:`run_dir_lock` holds 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import pickle
@@ -307,54 +307,3 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     return str(x)
-
-
-def make_labeller(r: Any, out: Path):
-    """The labeller a resolved run asks for (scripted teachers, or a VLM through the client)."""
-    if r.labeller == "vlm":
-        from varp_jax.labelling.vlm import make_vlm_labeller
-        from varp_jax.labelling.vlm_client import VLMConfig
-
-        cfg = VLMConfig(model=r.run.vlm_model, base_url=r.run.vlm_base_url, api_key_env=r.run.api_key_env,
-                        max_cost_usd=r.run.max_cost_usd, max_queries=r.run.max_queries)
-        return make_vlm_labeller(r.labeller_kind, r.images, r.task, cfg, run_dir=out, goal=r.run.goal,
-                                 goal_file=r.run.goal_file)
-    from varp_jax.labelling.scripted import make_teacher
-
-    kind = "oracle" if r.labeller == "scripted" else r.labeller
-    teacher = make_teacher(kind, seed=r.run.seed)
-    teacher.name = r.labeller
-    return teacher
-
-
-def _pair_key(pairs: Any, i: int, labeller: str) -> str:
-    h = hashlib.sha256(labeller.encode())
-    for side in (pairs.a, pairs.b):
-        for k in ("obs", "act", "mask"):
-            h.update(np.ascontiguousarray(side[k][i]).tobytes())
-    return h.hexdigest()
-
-
-def label_cached(labeller: Any, queries: list, pairs: Any, out: Path) -> np.ndarray:
-    """Labels for ``queries``. Scripted teachers' answers are stored in ``labels.jsonl`` keyed by a
-    hash of the two segments, so a resumed run re-uses them instead of asking again; VLM
-    labellers keep their own store (same file) and cache."""
-    if getattr(labeller, "needs_images", None) is not None:
-        return np.asarray(labeller.label(queries), np.float32)
-    from varp_jax.labelling.cache import LabelStore
-
-    store = LabelStore(out / "labels.jsonl")
-    keys = [_pair_key(pairs, i, labeller.name) for i in range(len(queries))]
-    # one query per distinct missing pair (a batch can hold the same pair twice: ask once)
-    first: dict[str, int] = {}
-    for i, k in enumerate(keys):
-        first.setdefault(k, i)
-    todo = [i for k, i in first.items() if store.get(k) is None]
-    if todo:
-        fresh = np.asarray(labeller.label([queries[i] for i in todo]), np.float32)
-        for i, y in zip(todo, fresh, strict=True):
-            store.put({"key": keys[i], "labeller": labeller.name, "label": float(y), "time": time.time(),
-                       "true_return_a": queries[i].true_return_a, "true_return_b": queries[i].true_return_b})
-    labels = np.asarray([store.get(k)["label"] for k in keys], np.float32)
-    store.close()
-    return labels

@@ -30,6 +30,8 @@ from varp_jax.config import RunConfig
 from varp_jax.entropy import knn_distance
 from varp_jax.envs import canonical_name, family
 from varp_jax.envs.pool import EnvPool
+from varp_jax.labelling.cache import label_cached
+from varp_jax.labelling.factory import make_labeller
 from varp_jax.metrics import misalignment, preference_accuracy
 from varp_jax.preferences import (
     EpisodeStore,
@@ -46,8 +48,6 @@ from varp_jax.run_io import (
     MetricsLog,
     NonFiniteError,
     RunInterrupted,
-    label_cached,
-    make_labeller,
 )
 
 SCRIPTED = ("scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic")

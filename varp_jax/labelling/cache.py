@@ -7,6 +7,9 @@ there or (after a crash mid-write) a torn fragment at the very end; fragments an
 unreadable lines are skipped on load and counted in ``n_bad_lines``. Writes are flushed
 immediately (``fsync`` optional). Several processes may append to one store (a shared cache):
 ``get`` re-reads whatever other writers appended since the last read before reporting a miss.
+
+:func:`label_cached` labels a feedback session's queries through it: a scripted teacher's answers are
+stored here too (keyed by a hash of the two segments), so a resumed run asks no pair twice.
 """
 
 from __future__ import annotations
@@ -15,8 +18,10 @@ import hashlib
 import json
 import os
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -141,3 +146,34 @@ class LabelStore:
             self.close()
         except Exception:
             pass
+
+
+def _pair_key(pairs: Any, i: int, labeller: str) -> str:
+    h = hashlib.sha256(labeller.encode())
+    for side in (pairs.a, pairs.b):
+        for k in ("obs", "act", "mask"):
+            h.update(np.ascontiguousarray(side[k][i]).tobytes())
+    return h.hexdigest()
+
+
+def label_cached(labeller: Any, queries: list, pairs: Any, out: Path) -> np.ndarray:
+    """Labels for ``queries``. Scripted teachers' answers are stored in ``labels.jsonl`` keyed by a
+    hash of the two segments, so a resumed run re-uses them instead of asking again; VLM
+    labellers keep their own store (same file) and cache."""
+    if getattr(labeller, "needs_images", None) is not None:
+        return np.asarray(labeller.label(queries), np.float32)
+    store = LabelStore(out / "labels.jsonl")
+    keys = [_pair_key(pairs, i, labeller.name) for i in range(len(queries))]
+    # one query per distinct missing pair (a batch can hold the same pair twice: ask once)
+    first: dict[str, int] = {}
+    for i, k in enumerate(keys):
+        first.setdefault(k, i)
+    todo = [i for k, i in first.items() if store.get(k) is None]
+    if todo:
+        fresh = np.asarray(labeller.label([queries[i] for i in todo]), np.float32)
+        for i, y in zip(todo, fresh, strict=True):
+            store.put({"key": keys[i], "labeller": labeller.name, "label": float(y), "time": time.time(),
+                       "true_return_a": queries[i].true_return_a, "true_return_b": queries[i].true_return_b})
+    labels = np.asarray([store.get(k)["label"] for k in keys], np.float32)
+    store.close()
+    return labels
