@@ -24,8 +24,9 @@ from benchmarks.common import exclusive, print_table, write_json
 from varp_jax import reward_model as rm
 from varp_jax import sac
 from varp_jax.config import RunConfig
+from varp_jax.mjx.buffers import init_carry
+from varp_jax.mjx.chunks import run_chunks
 from varp_jax.mjx.envs import make_mjx_task, max_resets, stagger_offsets
-from varp_jax.mjx.loop import init_carry, run_chunks
 from varp_jax.presets import MJX
 
 

@@ -4,9 +4,10 @@
 3x256 / batch 512, obs 39, act 4 and DMC walker 2x1024 / batch 1024, obs 24, act 6; K = 1, 10, 100,
 1000). ``--ks`` overrides the K list; ``--unroll 1 4 16`` also times ``update_many`` with
 ``SACConfig.scan_unroll`` > 1. Also times what ``--seeds`` runs per fused call and per policy
-call for 1 and 5 seeds (one device: each seed samples from its own buffer; the policy of all seeds in
-one dispatch). Each row also gives XLA's FLOP count of one update and the GFLOP/s that the measured
-rate implies (arithmetic-bound or not). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
+call for 1 and 5 seeds (the training loop's own calls, public in :mod:`varp_jax.train.seeds`; one
+device: each seed samples from its own buffer; the policy of all seeds in one dispatch). Each row
+also gives XLA's FLOP count of one update and the GFLOP/s that the measured rate implies
+(arithmetic-bound or not). Prints tables and writes ``runs/benchmarks/bench_sac.json``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from benchmarks.common import print_table, timeit, write_json
 from varp_jax import sac
-from varp_jax.train import _act_and_split, _act_and_split_seeds, _update_seeds
+from varp_jax.train.seeds import act_and_split, act_and_split_seeds, update_seeds
 
 
 def _data(key: jax.Array, obs_dim: int, act_dim: int, capacity: int) -> sac.ReplayData:
@@ -99,7 +100,7 @@ def _seed_row(cfg: sac.SACConfig, obs_dim: int, act_dim: int, n: int, k: int, ca
             s, _ = sac.update_many(holder["states"][0], datas[0], keys[0], cfg, num_steps=k)
             holder["states"] = [jax.block_until_ready(s)]
         else:
-            out, _ = _update_seeds(holder["states"], datas, keys, cfg, k)
+            out, _ = update_seeds(holder["states"], datas, keys, cfg, k)
             holder["states"] = jax.block_until_ready(out)
 
     t_fused = timeit(fused, repeats=repeats)
@@ -108,9 +109,9 @@ def _seed_row(cfg: sac.SACConfig, obs_dim: int, act_dim: int, n: int, k: int, ca
 
     def policy() -> None:
         if n == 1:
-            np.asarray(_act_and_split(st[0], obs[0], kl[0])[0])
+            np.asarray(act_and_split(st[0], obs[0], kl[0])[0])
         else:
-            np.asarray(_act_and_split_seeds([x.actor_params for x in st], obs, kl, st[0].actor_spec)[0])
+            np.asarray(act_and_split_seeds([x.actor_params for x in st], obs, kl, st[0].actor_spec)[0])
 
     policy()
     reps = 100

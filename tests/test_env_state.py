@@ -156,7 +156,7 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
     from types import SimpleNamespace
 
     from varp_jax.envs.registry import register
-    from varp_jax.train import _start_episodes
+    from varp_jax.train.loop import start_episodes
 
     register("nostate-test", "tests.test_env_state:_NoState", overwrite=True)
     with EnvPool("walker", 2, seed=5, backend="sync") as pool:
@@ -167,13 +167,13 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
         rows: list[tuple[str, dict]] = []
         log = SimpleNamespace(write=lambda name, row: rows.append((name, row)))
         L = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2), step=6, log=log)
-        np.testing.assert_array_equal(_start_episodes([L], pool), fresh)
+        np.testing.assert_array_equal(start_episodes([L], pool), fresh)
         assert "episodes in progress at step 6 were reset: the checkpoint holds no environment states" \
             in capsys.readouterr().out
         assert rows.pop() == ("events", {"step": 6, "event": "episodes_reset",
                                          "reason": "the checkpoint holds no environment states"})
         L._env_snaps = snaps
-        np.testing.assert_array_equal(_start_episodes([L], pool), np.stack([s["env"]["obs"] for s in snaps]))
+        np.testing.assert_array_equal(start_episodes([L], pool), np.stack([s["env"]["obs"] for s in snaps]))
         assert "restored the 2 episodes in progress at step 6" in capsys.readouterr().out
         assert rows.pop() == ("events", {"step": 6, "event": "episodes_restored", "num_envs": 2})
         assert L._env_snaps is None  # used once
@@ -189,7 +189,7 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
         logs = [SimpleNamespace(write=lambda name, row, s=s: rows.append((s, name, row))) for s in range(2)]
         L0 = SimpleNamespace(resumed=True, _env_snaps=snaps[:2], env_ids=range(0, 2), step=12, log=logs[0])
         L1 = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2, 4), step=12, log=logs[1])
-        obs = _start_episodes([L0, L1], pool)
+        obs = start_episodes([L0, L1], pool)
         np.testing.assert_array_equal(obs[:2], np.stack([s["env"]["obs"] for s in snaps[:2]]))
         np.testing.assert_array_equal(obs[2:], fresh[2:])
         out = capsys.readouterr().out
@@ -209,6 +209,6 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
     with EnvPool("nostate-test", 2, seed=0, backend="sync") as pool:
         pool.reset()
         L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4, log=log)
-        _start_episodes([L], pool)
+        start_episodes([L], pool)
         assert "were reset: _NoState (nostate) does not implement" in capsys.readouterr().out
         assert rows[-1][1]["event"] == "episodes_reset" and "does not implement" in rows[-1][1]["reason"]

@@ -334,22 +334,22 @@ def test_sac_run_and_resume_mid_episode(tmp_path: Path, monkeypatch: pytest.Monk
                                         capsys: pytest.CaptureFixture[str]):
     """A SAC run to the end; the same run interrupted at step 300 and resumed (the gym envs' episodes
     in progress restored from their snapshots) ends in the same replay buffer, env states and RNG."""
-    from varp_jax import train
     from varp_jax.run_io import RunInterrupted
+    from varp_jax.train import loop
 
     s = run_cli.main(_cfg(tmp_path / "a", "sac"))
     assert s["steps"] == STEPS and np.isfinite(s["episode_return"])
-    real = train._stop_if_asked
+    real = loop.stop_if_asked
 
     def stop_at_300(learners: list, stop: Any) -> None:
         if learners[0].step >= 300 and stop.signame is None:
             stop.signame = "SIGINT"  # as a Ctrl-C is recorded
         real(learners, stop)
 
-    monkeypatch.setattr(train, "_stop_if_asked", stop_at_300)
+    monkeypatch.setattr(loop, "stop_if_asked", stop_at_300)
     with pytest.raises(RunInterrupted):
         run_cli.main(_cfg(tmp_path / "b", "sac"))
-    monkeypatch.setattr(train, "_stop_if_asked", real)
+    monkeypatch.setattr(loop, "stop_if_asked", real)
     capsys.readouterr()
     assert run_cli.main(_cfg(tmp_path / "b", "sac", resume=True))["steps"] == STEPS
     assert "restored the 2 episodes in progress at step 300" in capsys.readouterr().out

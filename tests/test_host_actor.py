@@ -21,13 +21,15 @@ from tests.test_pipeline import STEPS, read_jsonl, small_cfg
 from varp_jax import sac
 from varp_jax import train as train_mod
 from varp_jax.launch import make_trainer
+from varp_jax.train import loop as train_loop
 from varp_jax.train import resolve
+from varp_jax.train import seeds as train_seeds
 
 
 def _record_acts(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int, int, int]]:
     """(env step, SAC updates of the acting policy, SAC updates done, replay rows) at every policy act."""
     seen: list[tuple[int, int, int, int]] = []
-    real = train_mod._act_all
+    real = train_loop.act_all
 
     def spy(learners, obs):
         L = learners[0]
@@ -36,7 +38,7 @@ def _record_acts(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int, int, i
             seen.append((L.step, L.actor_host_step if L.r.host_actor else done, done, L.replay.size))
         return real(learners, obs)
 
-    monkeypatch.setattr(train_mod, "_act_all", spy)
+    monkeypatch.setattr(train_loop, "act_all", spy)
     return seen
 
 
@@ -77,12 +79,12 @@ def test_host_actor_acts_with_the_current_policy(tmp_path: Path, monkeypatch: py
     assert all(policy == done for _, policy, done, _ in acts)
     assert len({d for _, _, d, _ in acts}) > 3  # the acting policy changed during the run
     obs = np.asarray(jax.random.normal(jax.random.PRNGKey(3), (1, 2, t.obs_dim)))
-    key = jax.device_put(jax.random.PRNGKey(4), train_mod._host())
+    key = jax.device_put(jax.random.PRNGKey(4), train_seeds.host_device())
     t._refresh_host_actor()
-    a_host, _ = train_mod._act_and_split_seeds([t.actor_host], obs, [key], t.sac_state.actor_spec)
-    a_dev, _ = train_mod._act_and_split(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(4))
+    a_host, _ = train_seeds.act_and_split_seeds([t.actor_host], obs, [key], t.sac_state.actor_spec)
+    a_dev, _ = train_seeds.act_and_split(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(4))
     np.testing.assert_allclose(np.asarray(a_host[0]), np.asarray(a_dev), rtol=1e-5, atol=1e-6)
-    d_host = train_mod._act_deterministic(t.actor_host, obs[0], t.sac_state.actor_spec)
+    d_host = train_seeds.act_deterministic(t.actor_host, obs[0], t.sac_state.actor_spec)
     d_dev = sac.act(t.sac_state, jnp.asarray(obs[0]), jax.random.PRNGKey(0), deterministic=True)
     np.testing.assert_allclose(np.asarray(d_host), np.asarray(d_dev), rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(d_host), np.asarray(a_dev))  # the sampled action is not the mean
@@ -138,14 +140,14 @@ def test_several_seeds_with_the_host_actor_and_async_updates(tmp_path: Path,
     from varp_jax.train import MultiSeedTrainer
 
     seen: list[list[tuple[int, int]]] = []
-    real = train_mod._act_all
+    real = train_loop.act_all
 
     def spy(learners, obs):
         if learners[0].step >= learners[0].r.seed_steps:
             seen.append([(L.actor_host_step, int(L.sac_state.step)) for L in learners])
         return real(learners, obs)
 
-    monkeypatch.setattr(train_mod, "_act_all", spy)
+    monkeypatch.setattr(train_loop, "act_all", spy)
     rs = [resolve(small_cfg(tmp_path / f"s{s}", "sac", seed=s, host_actor=True, async_updates=True,
                             update_every=5, eval_every=100_000, checkpoint_every=100_000)) for s in (3, 4)]
     ms = MultiSeedTrainer(rs)
@@ -224,14 +226,14 @@ def test_several_seeds_async_resumed_mid_episode_equal_the_run_without_interrupt
                 for s in (3, 4)]
 
     MultiSeedTrainer(cfgs("whole")).run()
-    real_stop = train_mod._stop_if_asked
+    real_stop = train_loop.stop_if_asked
 
     def stop_at_1500(learners: list, stop: Any) -> None:
         if learners[0].step >= 1500 and stop.signame is None:
             stop.signame = "SIGTERM"
         real_stop(learners, stop)
 
-    monkeypatch.setattr(train_mod, "_stop_if_asked", stop_at_1500)
+    monkeypatch.setattr(train_loop, "stop_if_asked", stop_at_1500)
     with pytest.raises(RunInterrupted):
         MultiSeedTrainer(cfgs("cut")).run()
     monkeypatch.undo()

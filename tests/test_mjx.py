@@ -21,8 +21,11 @@ import pytest
 
 from experiments import run as run_cli
 from varp_jax.config import RunConfig
+from varp_jax.mjx import buffers as mjx_buffers
+from varp_jax.mjx import chunks as mjx_chunks
 from varp_jax.mjx import loop as mjx_loop
 from varp_jax.mjx.envs import dm_control_states, make_mjx_task, set_state
+from varp_jax.train import loop as cpu_loop
 
 OBS_TOL = 1e-3  # float32 MJX vs float64 MuJoCo after one control step (measured: ~1.2e-5)
 REWARD_TOL = 1e-4
@@ -231,7 +234,7 @@ def mjx_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, int, d
     import io
 
     out = tmp_path_factory.mktemp("mjx") / "run"
-    compiled = mjx_loop._run_chunks._cache_size()
+    compiled = mjx_chunks._run_chunks._cache_size()
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed), pytest.MonkeyPatch.context() as mp:
         log = record_sessions(mp)
@@ -285,7 +288,7 @@ def test_mjx_run_end_to_end_and_resume(mjx_run, tmp_path):
               if e["event"] == "first_device_call"]
     assert [e["step"] > 0 and e["seconds"] > 0 for e in firsts] == [True, True]  # each process's first call
     # the entropy and learned-reward phases, and the resumed run, use one compiled loop
-    assert mjx_loop._run_chunks._cache_size() - compiled <= 1
+    assert mjx_chunks._run_chunks._cache_size() - compiled <= 1
 
 
 def _rows(out: Path, name: str) -> list[dict]:
@@ -311,14 +314,14 @@ HOST_KEYS = ("store", "prefs", "schedule", "rng", "episodes", "step", "episodes_
 
 
 def _stop_at(monkeypatch, step: int) -> None:
-    real_stop = mjx_loop._stop_if_asked
+    real_stop = cpu_loop.stop_if_asked
 
     def stop(learners: list, s) -> None:
         if learners[0].step >= step and s.signame is None:
             s.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
         real_stop(learners, s)
 
-    monkeypatch.setattr(mjx_loop, "_stop_if_asked", stop)
+    monkeypatch.setattr(cpu_loop, "stop_if_asked", stop)
 
 
 def test_mjx_resume_mid_episode_equals_the_uninterrupted_run(mjx_run, tmp_path, monkeypatch):
@@ -353,10 +356,10 @@ def test_mjx_resume_mid_episode_equals_the_uninterrupted_run(mjx_run, tmp_path, 
         run_cli.main(_cfg(out, steps=7000, resume=True, mjx_stagger=False))
 
 
-def _ring(L: int, B: int, d: int, key: jax.Array) -> mjx_loop.Ring:
+def _ring(L: int, B: int, d: int, key: jax.Array) -> mjx_buffers.Ring:
     k = jax.random.split(key, 2)
     z = jnp.zeros((L, B))
-    return mjx_loop.Ring(jax.random.normal(k[0], (L, B, d)), jnp.zeros((L, B, 6)),
+    return mjx_buffers.Ring(jax.random.normal(k[0], (L, B, d)), jnp.zeros((L, B, 6)),
                          jax.random.normal(k[1], (L, B, d)), z, z, jnp.asarray(0, jnp.int32),
                          jnp.asarray(L, jnp.int32))
 
@@ -365,9 +368,9 @@ def test_entropy_relabel_in_blocks_equals_one_pass(monkeypatch):
     from varp_jax.entropy import knn_distance
 
     ring, key = _ring(64, 128, 24, jax.random.key(0)), jax.random.key(1)
-    monkeypatch.setattr(mjx_loop, "ENTROPY_BLOCK", 1000)  # does not divide the 8192 rows: a padded block
-    got = jax.jit(mjx_loop._entropy_relabel)(ring, key).reward
-    data = mjx_loop._ring_data(ring, True)
+    monkeypatch.setattr(mjx_chunks, "ENTROPY_BLOCK", 1000)  # does not divide the 8192 rows: a padded block
+    got = jax.jit(mjx_chunks._entropy_relabel)(ring, key).reward
+    data = mjx_buffers.ring_data(ring, True)
     idx = jax.random.randint(jax.random.split(key)[0], (10_000,), 0, data.size)
     full = data.next_obs[idx]
     want = knn_distance(data.next_obs, full, k=5) / jnp.std(knn_distance(full[:2048], full, k=5))
@@ -382,9 +385,9 @@ def test_entropy_relabel_of_a_partly_filled_ring_covers_the_filled_rows_only(mon
     ring, key = _ring(64, 128, 24, jax.random.key(2)), jax.random.key(3)
     ring = ring._replace(filled=jnp.asarray(20, jnp.int32), ptr=jnp.asarray(20, jnp.int32),
                          reward=jnp.full((64, 128), -7.0))
-    monkeypatch.setattr(mjx_loop, "ENTROPY_BLOCK", 1000)  # 3 blocks cover the 2,560 rows
-    got = np.asarray(jax.jit(mjx_loop._entropy_relabel)(ring, key).reward).reshape(-1)
-    data = mjx_loop._ring_data(ring, True)
+    monkeypatch.setattr(mjx_chunks, "ENTROPY_BLOCK", 1000)  # 3 blocks cover the 2,560 rows
+    got = np.asarray(jax.jit(mjx_chunks._entropy_relabel)(ring, key).reward).reshape(-1)
+    data = mjx_buffers.ring_data(ring, True)
     idx = jax.random.randint(jax.random.split(key)[0], (10_000,), 0, data.size)
     full = data.next_obs[idx]
     want = knn_distance(data.next_obs[:2560], full, k=5) / jnp.std(knn_distance(full[:2048], full, k=5))
@@ -395,7 +398,7 @@ def test_entropy_relabel_of_a_partly_filled_ring_covers_the_filled_rows_only(mon
 def test_entropy_relabel_memory_stays_small_at_1m_rows():
     """A 1M-row ring (1024 envs) must not need one [1M, 4096] distance tile (33 GB before blocking)."""
     shapes = jax.eval_shape(lambda: _ring(1_000_000 // 1024, 1024, 24, jax.random.key(0)))  # no allocation
-    compiled = jax.jit(mjx_loop._entropy_relabel).lower(shapes, jax.random.key(0)).compile()
+    compiled = jax.jit(mjx_chunks._entropy_relabel).lower(shapes, jax.random.key(0)).compile()
     mem = compiled.memory_analysis()
     if mem is None:
         pytest.skip("this backend reports no memory analysis")
@@ -486,11 +489,11 @@ def test_mjx_seeds_vmapped(mjx_run, tmp_path, monkeypatch):
     monkeypatch.undo()
     assert (out / "s0" / "checkpoints" / "step_000003000").exists()
     assert (out / "s1" / "checkpoints" / "step_000003000").exists()
-    compiled = mjx_loop._run_chunks_seeds._cache_size()
+    compiled = mjx_chunks._run_chunks_seeds._cache_size()
     with pytest.MonkeyPatch.context() as mp:
         log = record_sessions(mp)
         summaries = run_cli.main(_cfg(out, seeds="0,1", resume=True))
-    assert mjx_loop._run_chunks_seeds._cache_size() - compiled <= 1
+    assert mjx_chunks._run_chunks_seeds._cache_size() - compiled <= 1
     assert [s["steps"] for s in summaries] == [6000, 6000]
     lone = _rows(mjx_run[0], "metrics")
     for name in ("eval", "metrics"):
@@ -528,10 +531,10 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
         copy = lambda c: jax.tree.map(jnp.copy, c)
         one = jnp.asarray(1, jnp.int32)
         for phase, sac_atol, reward_rtol in (("true", VMAP_ATOL, 0.0), ("entropy", VMAP_ATOL, 1e-3)):
-            alone, _ = mjx_loop.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
-            batch = mjx_loop.stack_seeds([copy(x.carry) for x in ts])
-            batch, _ = mjx_loop.run_chunks(t.task, batch, one, phase=phase, seeds=True, **kw)
-            row = mjx_loop.seed_of(batch, 0)
+            alone, _ = mjx_chunks.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
+            batch = mjx_buffers.stack_seeds([copy(x.carry) for x in ts])
+            batch, _ = mjx_chunks.run_chunks(t.task, batch, one, phase=phase, seeds=True, **kw)
+            row = mjx_buffers.seed_of(batch, 0)
             assert int(row.step) == t.k_steps * t.r.num_envs == t.r.seed_steps
             leaves = zip(jax.tree_util.tree_flatten_with_path(alone)[0],
                          jax.tree_util.tree_flatten_with_path(row)[0], strict=True)
@@ -546,7 +549,7 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
                     np.testing.assert_array_equal(x, y, err_msg=name)
             print(f"{phase}: vmapped vs alone, largest difference in the SAC state {worst:.2g}")
             assert worst <= sac_atol, (phase, worst)
-            other = mjx_loop.seed_of(batch, 1)
+            other = mjx_buffers.seed_of(batch, 1)
             assert not np.allclose(np.asarray(other.ring.obs), np.asarray(row.ring.obs))  # seed 1's own
     finally:
         for x in ts:

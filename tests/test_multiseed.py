@@ -10,7 +10,7 @@ import numpy as np
 
 from varp_jax import sac
 from varp_jax.config import RunConfig
-from varp_jax.train import _unstack
+from varp_jax.train.seeds import unstack_trees
 
 
 def _data(key, n=256, d=5, a=2):
@@ -47,7 +47,7 @@ import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, os.getcwd())
 from tests.test_multiseed import _data
 from varp_jax import sac
-from varp_jax.train import _unstack, _update_seeds, seed_devices, update_on_devices
+from varp_jax.train.seeds import seed_devices, unstack_trees, update_on_devices, update_seeds
 devs = jax.devices()
 assert len(devs) == 4
 cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
@@ -55,7 +55,7 @@ keys = jax.random.split(jax.random.PRNGKey(1), 15)
 states = [sac.init(keys[i], 5, 2, cfg) for i in range(5)]
 datas = [_data(keys[5 + i], n=n) for i, n in enumerate((256, 100, 300, 64, 200))]
 ukeys = [keys[10 + i] for i in range(5)]
-ref, mref = _update_seeds([jax.tree.map(jnp.copy, s) for s in states], datas, jnp.stack(ukeys), cfg, 5)
+ref, mref = update_seeds([jax.tree.map(jnp.copy, s) for s in states], datas, jnp.stack(ukeys), cfg, 5)
 where = seed_devices(5)
 assert [d.id for d in where] == [0, 1, 2, 3, 0], where
 assert seed_devices(1) is None
@@ -67,7 +67,7 @@ for i, d in enumerate(where):  # each seed's new state and metrics stay on its d
 for i, (x, y) in enumerate(zip(ref, out)):
     for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
-for a, b in zip(_unstack(mref, 5), ms):
+for a, b in zip(unstack_trees(mref, 5), ms):
     np.testing.assert_allclose(float(a.critic_loss), float(b.critic_loss), rtol=2e-4)
 print("OK per device", sorted({d.id for d in where}))
 '''
@@ -88,9 +88,9 @@ _END_TO_END = r'''
 import os, sys
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4 --xla_dump_to=" + sys.argv[1]
 import jax
-import varp_jax.train as T
+from varp_jax.train import loop, seeds
 calls, placed = [], []
-orig_update, orig_run = T.update_on_devices, T.run_learners
+orig_update, orig_run = seeds.update_on_devices, loop.run_learners
 def spy_update(states, datas, keys, devices, cfg, k):
     calls.append([sorted({d.id for x in jax.tree.leaves((st, dt)) for d in x.devices()})
                   for st, dt in zip(states, datas)])
@@ -101,7 +101,7 @@ def spy_run(learners, pool):
         arrays = jax.tree.leaves((L.sac_state, L.reward_state, L.key, L.replay._dev))
         placed.append((L.device.id, sorted({d.id for x in arrays for d in x.devices()})))
     return res
-T.update_on_devices, T.run_learners = spy_update, spy_run
+seeds.update_on_devices, loop.run_learners = spy_update, spy_run
 from experiments.run import main
 from varp_jax.config import RunConfig
 if __name__ == "__main__":
@@ -135,7 +135,7 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
         assert (run / "summary.json").exists() and (run / "labels.jsonl").read_text().strip()
     files = sorted(dump.glob("*after_optimizations.txt"))
     texts = [p.read_text() for p in files]
-    assert any("_update_seeds" in t for t in texts) and any("update_many" in t for t in texts)
+    assert any("update_seeds" in t for t in texts) and any("update_many" in t for t in texts)
     coll = [p.name for p, t in zip(files, texts, strict=True)
             if any(op in t for op in (" all-reduce(", " all-gather(", " collective-permute("))]
     assert not coll, coll
@@ -143,7 +143,7 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
 
 def test_update_seeds_from_own_buffers_equals_per_seed_updates():
     """The single-device path: each seed samples from its own buffer (sizes differ), no stacking."""
-    from varp_jax.train import _update_seeds
+    from varp_jax.train.seeds import update_seeds
 
     cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
     keys = jax.random.split(jax.random.PRNGKey(2), 9)
@@ -152,31 +152,31 @@ def test_update_seeds_from_own_buffers_equals_per_seed_updates():
     upd = [keys[6], keys[7], keys[8]]
     singles = [sac.update_many(jax.tree.map(jnp.copy, st), dt, k, cfg, 6)
                for st, dt, k in zip(states, datas, upd, strict=True)]
-    out, m = _update_seeds([jax.tree.map(jnp.copy, st) for st in states], datas, jnp.stack(upd), cfg, 6)
+    out, m = update_seeds([jax.tree.map(jnp.copy, st) for st in states], datas, jnp.stack(upd), cfg, 6)
     assert len(out) == 3 and m.critic_loss.shape == (3,)
-    for (st2, m1), sv, mv in zip(singles, out, _unstack(m, 3), strict=True):
+    for (st2, m1), sv, mv in zip(singles, out, unstack_trees(m, 3), strict=True):
         for x, y in zip(jax.tree.leaves(st2), jax.tree.leaves(sv), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
         np.testing.assert_allclose(float(m1.critic_loss), float(mv.critic_loss), rtol=2e-4)
     # seed 1 samples rows < 100 of its own buffer: poisoning the rows above changes nothing
     bad = datas[1]._replace(obs=datas[1].obs.at[100:].set(1e6), next_obs=datas[1].next_obs.at[100:].set(1e6))
-    again, _ = _update_seeds([jax.tree.map(jnp.copy, st) for st in states], [datas[0], bad, datas[2]],
+    again, _ = update_seeds([jax.tree.map(jnp.copy, st) for st in states], [datas[0], bad, datas[2]],
                              jnp.stack(upd), cfg, 6)
     for x, y in zip(jax.tree.leaves(again[1]), jax.tree.leaves(out[1]), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
 
 
 def test_act_for_several_seeds_equals_each_seed_alone():
-    from varp_jax.train import _act_and_split, _act_and_split_seeds
+    from varp_jax.train.seeds import act_and_split, act_and_split_seeds
 
     cfg = sac.SACConfig(hidden=(16, 16))
     keys = jax.random.split(jax.random.PRNGKey(5), 6)
     states = [sac.init(keys[i], 5, 2, cfg) for i in range(3)]
     obs = np.asarray(jax.random.normal(keys[3], (3, 4, 5)))
-    act, new = _act_and_split_seeds([s.actor_params for s in states], jnp.asarray(obs),
+    act, new = act_and_split_seeds([s.actor_params for s in states], jnp.asarray(obs),
                                     [keys[4], keys[5], keys[0]], states[0].actor_spec)
     assert act.shape == (3, 4, 2)
     for i, k in enumerate([keys[4], keys[5], keys[0]]):
-        a1, k1 = _act_and_split(states[i], jnp.asarray(obs[i]), k)
+        a1, k1 = act_and_split(states[i], jnp.asarray(obs[i]), k)
         np.testing.assert_allclose(np.asarray(act[i]), np.asarray(a1), rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(np.asarray(new[i]), np.asarray(k1))

@@ -1,4 +1,4 @@
-"""End-to-end tests of the training pipeline (``experiments/run.py`` + ``varp_jax/train.py``).
+"""End-to-end tests of the training pipeline (``experiments/run.py`` + ``varp_jax/train/``).
 
 Runs are tiny (``--small``, DMC cheetah, 3000 steps, one evaluation episode) and run in this process
 where possible, with the same shapes, so JAX's compile cache is shared between the tests. With two
@@ -244,10 +244,10 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     # a second run without --resume is refused; with it, it continues from the checkpoint
     with pytest.raises(SystemExit, match="--resume"):
         run_cli.check(small_cfg(out, "varp", checkpoint_every=500))
-    from varp_jax import train
+    from varp_jax.labelling import factory
 
     asked: list[int] = []
-    real_make = make_labeller
+    real_make = factory.make_labeller
 
     def counting_make(r: Any, o: Path) -> Any:
         teacher = real_make(r, o)
@@ -261,7 +261,7 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
         return teacher
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(train, "make_labeller", counting_make)
+    mp.setattr(factory, "make_labeller", counting_make)  # the trainer builds its labeller here
     try:
         summary = run_cli.main(small_cfg(out, "varp", checkpoint_every=500, resume=True))
     finally:
@@ -304,11 +304,11 @@ def test_resume_without_checkpoint_starts_over_cleanly(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- NaN guard
 def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    from varp_jax import train
+    from varp_jax import sac, train
 
     out = tmp_path / "run"
     latest = out / "checkpoints" / "LATEST"
-    real = train.sac.update_many
+    real = sac.update_many
 
     def poisoned(state, data, key, cfg, num_steps=1):
         state, m = real(state, data, key, cfg, num_steps)
@@ -316,7 +316,7 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
             m = m._replace(critic_loss=m.critic_loss * np.nan)
         return state, m
 
-    monkeypatch.setattr(train.sac, "update_many", poisoned)
+    monkeypatch.setattr(sac, "update_many", poisoned)  # the one-seed call of update_on_devices
     r = train.resolve(small_cfg(out, "sac", checkpoint_every=1000))
     trainer = train.Trainer(r)
     with pytest.raises(NonFiniteError, match=r"SAC loss is not finite at step \d+.*critic_loss.*nan"):
@@ -671,22 +671,22 @@ def test_resume_mid_episode_continues_the_episodes_exactly(run_method, tmp_path:
     progress at the checkpoint complete with their full 1000 steps), preferences and final env states."""
     import pickle
 
-    from varp_jax import train
     from varp_jax.run_io import RunInterrupted
+    from varp_jax.train import loop
 
     out_a, _ = run_method("pebble")
     out = tmp_path / "run"
-    real_stop = train._stop_if_asked
+    real_stop = loop.stop_if_asked
 
     def stop_at_1500(learners: list, stop: Any) -> None:
         if learners[0].step >= 1500 and stop.signame is None:
             stop.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
         real_stop(learners, stop)
 
-    monkeypatch.setattr(train, "_stop_if_asked", stop_at_1500)
+    monkeypatch.setattr(loop, "stop_if_asked", stop_at_1500)
     with pytest.raises(RunInterrupted):
         run_cli.main(small_cfg(out))
-    monkeypatch.setattr(train, "_stop_if_asked", real_stop)
+    monkeypatch.setattr(loop, "stop_if_asked", real_stop)
     ckpt = out / "checkpoints" / "step_000001500" / "host.pkl"
     with open(ckpt, "rb") as f:
         mid = pickle.load(f)

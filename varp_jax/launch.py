@@ -13,7 +13,8 @@ from typing import Any
 
 from varp_jax.config import RunConfig
 from varp_jax.run_io import run_dir_lock
-from varp_jax.train import Resolved, Trainer, resolve
+from varp_jax.train.learner import Trainer
+from varp_jax.train.settings import Resolved, resolve
 
 
 def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> dict[str, Any]:

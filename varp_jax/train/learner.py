@@ -1,0 +1,267 @@
+"""One seed's learner, :class:`Trainer`: its state (agent, reward model, replay buffer, preference
+data, schedule, logs), put together from its parts -- :class:`~varp_jax.train.phases.Phases`
+(Algorithm 1's steps besides the environment steps), :class:`~varp_jax.train.evaluation.Evaluation`,
+:class:`~varp_jax.train.checkpointing.Checkpointing` -- and what is due after each step. Several seeds
+in one process: :class:`MultiSeedTrainer`. The step loop itself is :mod:`varp_jax.train.loop`."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from varp_jax import reward_model as rm
+from varp_jax import sac
+from varp_jax.envs.pool import EnvPool
+from varp_jax.labelling import factory as labelling
+from varp_jax.preferences import EpisodeStore, FeedbackSchedule, PreferenceBuffer
+from varp_jax.replay import ReplayBuffer
+from varp_jax.run_io import Checkpointer, GracefulStop, MetricsLog, RunInterrupted
+from varp_jax.train import loop, seeds
+from varp_jax.train.checkpointing import Checkpointing
+from varp_jax.train.evaluation import Evaluation
+from varp_jax.train.phases import Phases
+from varp_jax.train.progress import postfix
+from varp_jax.train.settings import Resolved, with_labeller
+
+
+class Trainer(Phases, Evaluation, Checkpointing):
+    """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
+
+    device: jax.Device | None = None  # see __init__; subclasses that skip __init__ keep the default
+
+    def __init__(self, r: Resolved, pool: EnvPool | None = None, labeller: Any = None,
+                 device: jax.Device | None = None):
+        """``pool``: a pool shared with other seeds (see :class:`MultiSeedTrainer`); ``None``
+        makes this run's own pool of ``num_envs`` environments.
+
+        ``device``: where this run's SAC and reward states, replay mirror and preference arrays live
+        and its device calls run (:meth:`on_device`); ``None``: JAX's default device. ``--seeds``
+        on several local devices gives each seed one (:func:`seed_devices`).
+
+        ``labeller``: your own :class:`~varp_jax.labelling.base.Labeller` (any object with ``name``,
+        ``needs_images`` and ``label(pairs) -> labels``) instead of the one ``r.labeller`` names;
+        it needs a preference-based method. Its ``needs_images`` (``"sketch"``, ``"final"`` or
+        ``None``) decides what the pool renders for it. Labellers with ``needs_images=None`` have
+        their answers stored in ``labels.jsonl`` (keyed by ``name`` and the pair) and re-used on resume.
+        """
+        if labeller is not None:
+            r = with_labeller(r, labeller)
+        self.r = r
+        self.device = device
+        self.out = Path(r.out)
+        self.pref_based = r.run.method != "sac"
+        self._own_pool = pool is None
+        self.pool = pool if pool is not None else loop.make_pool([r])
+        d, a = self.pool.obs_dim, self.pool.act_dim
+        self.obs_dim, self.act_dim = d, a
+        with self.on_device():
+            self.key = jax.random.PRNGKey(r.run.seed)
+            self.key, k1, k2 = jax.random.split(self.key, 3)
+            self.sac_state = sac.init(k1, d, a, r.sac)
+            self.reward_state = rm.init(k2, d, a, r.reward)
+        self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
+        self._init_host_side(labeller)
+        # the training envs this run owns in ``pool`` (set by run_learners), the snapshots of their
+        # episodes in progress that a checkpoint held, and the pool steps collected since the last SAC call
+        self.env_ids: range | None = None
+        self._env_snaps: list[dict[str, Any]] | None = None
+        self._env_snap_error: str | None = None
+        self.pending = 0
+        self.resumed = False  # set by maybe_resume: whether a checkpoint was loaded
+        if r.host_actor:  # the host actor's own key stream (its sampling noise), on the CPU
+            key = jax.random.fold_in(jax.random.PRNGKey(r.run.seed), 1)
+            self.act_key = jax.device_put(key, seeds.host_device())
+            self._refresh_host_actor()
+
+    def _init_host_side(self, labeller: Any, store_size: int = 100) -> None:
+        """Preference data, schedule, RNG streams, counters, labeller, reward-model functions, logs
+        and checkpointer: everything a trainer holds besides environments, replay and agent (shared
+        with :class:`varp_jax.mjx.loop.MJXTrainer`)."""
+        r = self.r
+        self.store = EpisodeStore(max_size=store_size)
+        self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
+        self.schedule = FeedbackSchedule(r.feedback)
+        self.rng = np.random.default_rng(r.run.seed)
+        # metrics draw their pairs from their own stream, so --log-every never changes the training run
+        self.metrics_rng = np.random.default_rng([r.run.seed, 1])
+        self.step = 0
+        self.episodes = 0
+        self.recent: list[dict[str, Any]] = []
+        if labeller is None and self.pref_based:
+            labeller = labelling.make_labeller(r, self.out)
+        self.labeller = labeller
+        # the reward model's functions of params, bound to a custom network when one is configured
+        net = r.reward.net
+        self._predict = rm.predict if net is None else functools.partial(rm.predict, net=net)
+        self._pref_probs = rm.pref_probs if net is None else functools.partial(rm.pref_probs, net=net)
+        self.ckpt = Checkpointer(self.out / "checkpoints")
+        self.log = MetricsLog(self.out, tensorboard=True)
+        self.last_reward_info: dict[str, float] = {}
+        self._eval_pool: EnvPool | None = None
+        self._eval_obs: np.ndarray | None = None
+        self._eval_resets = 0  # resets of the evaluation pool so far (each with new seeds)
+        self._eval_snaps: list[dict[str, Any]] | None = None  # a checkpoint's evaluation envs, to restore
+        self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
+        self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
+        self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
+        self._stop: GracefulStop | None = None  # the running loop's signal handler (names long work)
+        self.timers: dict[str, float] = {}
+        self.sac_info: dict[str, float] = {}  # the losses of the last SAC call that was checked
+        self._sac_pending: Any = None  # the metrics of a SAC call still on the device (not checked)
+        self.act_key: jax.Array | None = None  # host actor only
+        self.actor_host: Any = None  # host actor only: the CPU copy of the policy's parameters
+        self.actor_host_step = 0
+
+    def on_device(self) -> contextlib.AbstractContextManager:
+        """``jax.default_device(self.device)`` (nothing when ``device`` is ``None``): arrays made and
+        calls run inside it land on this run's device. Placement only: an array that strays to
+        another device is copied back when used, never wrong."""
+        return seeds.on_device(self.device)
+
+    def _timed(self, name: str, t0: float) -> float:
+        """Add the seconds since ``t0`` to timer ``name``; returns them."""
+        sec = time.perf_counter() - t0
+        self.timers[name] = self.timers.get(name, 0.0) + sec
+        return sec
+
+    def _split(self) -> jax.Array:
+        self.key, k = jax.random.split(self.key)
+        return k
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``steps``; the environment pools, logs and labeller are closed however it ends
+        (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
+        try:
+            return self._run()
+        except KeyboardInterrupt as e:
+            if not isinstance(e, RunInterrupted):  # stopped at once: no waiting for an evaluation
+                self.abandon_eval()
+            raise
+        finally:
+            self.close()
+
+    def _run(self) -> dict[str, Any]:
+        return loop.run_learners([self], self.pool)[0]
+
+    def close(self) -> None:
+        """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
+        if self._eval_future is not None:  # a finished evaluation is kept; one that failed is not
+            step = self._eval_future[0]
+            try:
+                self.finish_eval()
+            except Exception as e:  # closing, maybe after another error: report it and go on
+                print(f"the evaluation at step {step:,} failed: {e!r}")
+        if self._eval_exec is not None:
+            self._eval_exec.shutdown(wait=True)
+            self._eval_exec = None
+        if self._own_pool:
+            self.pool.close()
+        if self._eval_pool is not None:
+            self._eval_pool.close()
+        self.log.close()
+        if self.labeller is not None and hasattr(self.labeller, "close"):
+            self.labeller.close()
+
+    def after_step(self, sac_info: dict[str, float], t0: float, s0: int, bar,
+                   prev: int | None = None) -> None:
+        """What is due at the current step, in order: the feedback session (Algorithm 1: query the
+        labeller, update the reward model, relabel the buffer), the metrics row, the evaluation and the
+        checkpoint; ``prev``: the step before the last advance (default: one pool step, ``num_envs``,
+        earlier)."""
+        r = self.r
+        n = self.step - prev if prev is not None else r.num_envs
+        if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
+            tc = time.perf_counter()
+            with self._doing(f"the feedback session at step {self.step:,}"):
+                self.feedback_session()
+            self._timed("feedback", tc)
+        if self._due(r.run.log_every, n):
+            self.log_row(sac_info, t0, s0, bar)
+        self.finish_eval(wait=False)  # --async-eval: the row of an evaluation that has finished
+        self.evaluate_and_checkpoint(self._due(r.eval_every, n), self._due(r.checkpoint_every, n))
+
+    def _due(self, every: int, n: int) -> bool:
+        """Whether the last ``n`` steps passed a multiple of ``every``, or the run is at its end."""
+        return self.step // every != (self.step - n) // every or self.step >= self.r.steps
+
+    def log_row(self, sac_info: dict[str, float], t0: float, s0: int, bar) -> None:
+        """The metrics row of this step (``metrics.jsonl``, TensorBoard, the progress bar's summary)."""
+        row = self._row(sac_info, (self.step - s0) / max(time.time() - t0, 1e-9))
+        self.log.write("metrics", row)
+        if bar is not None:
+            bar.set_postfix_str(postfix(row))
+
+    def evaluate_and_checkpoint(self, eval_due: bool, ckpt_due: bool) -> None:
+        """The evaluation and the checkpoint due at this step. With ``--async-eval`` (but not at the
+        end) the checkpoint goes first and the evaluation starts in its thread."""
+        if eval_due and self.r.run.async_eval and self.step < self.r.steps:
+            if ckpt_due:  # first, so that the evaluation overlaps the steps after it
+                self._eval_owed = self.step  # held by the checkpoint: a resume from it evaluates again
+                self.checkpoint_now()
+                self._eval_owed = None
+            tc = time.perf_counter()
+            self.start_eval()
+            self._timed("eval", tc)
+            return
+        if eval_due:
+            tc = time.perf_counter()
+            with self._doing(f"the evaluation at step {self.step:,}"):
+                self.log.write("eval", {"step": self.step, **self.evaluate()})
+            self._timed("eval", tc)
+        if ckpt_due:
+            self.checkpoint_now()
+
+    def _doing(self, what: str) -> contextlib.AbstractContextManager:
+        """Names long work for a first SIGINT/SIGTERM's message (:meth:`GracefulStop.doing`)."""
+        return self._stop.doing(what) if self._stop is not None else contextlib.nullcontext()
+
+    def _row(self, sac_info: dict[str, float], sps: float) -> dict[str, Any]:
+        rec = self._recent_on_host()[-10:]
+        row: dict[str, Any] = {"step": self.step, "episodes": self.episodes, "steps_per_s": sps}
+        if rec:
+            row["episode_return"] = float(np.mean([e["return"] for e in rec]))
+            row["learned_return"] = float(np.mean([e["learned_return"] for e in rec]))
+            if rec[0]["success"] is not None:
+                row["success"] = float(np.mean([bool(e["success"]) for e in rec]))
+        if self.pref_based:
+            row.update(labels_used=len(self.prefs), queries=self.schedule.total_feedback,
+                       **self.last_reward_info, **self.reward_metrics())
+            stats = getattr(self.labeller, "stats", None)
+            if callable(stats):
+                st = stats()
+                row.update(vlm_cost_usd=float(st.get("cost_usd", 0.0)), vlm_requests=st.get("requests", 0))
+        row.update({f"sac_{k}": v for k, v in sac_info.items()})
+        row.update({f"time_{k}": v for k, v in self.timers.items()})
+        return row
+
+
+class MultiSeedTrainer:
+    """Several seeds of one configuration in one process: one pool with every seed's environments,
+    the SAC states updated in one ``jax.vmap``-ed call per device (each seed on its own device when
+    there are several, :func:`seed_devices`); one run directory per seed."""
+
+    def __init__(self, rs: list[Resolved]):
+        self.rs = rs
+        self.pool = loop.make_pool(rs)
+        devices = seeds.seed_devices(len(rs)) or [None] * len(rs)
+        self.learners = [Trainer(r, pool=self.pool, device=dev) for r, dev in zip(rs, devices, strict=True)]
+
+    def run(self) -> list[dict[str, Any]]:
+        try:
+            return loop.run_learners(self.learners, self.pool)
+        except KeyboardInterrupt as e:
+            if not isinstance(e, RunInterrupted):  # stopped at once (see Trainer.run)
+                for L in self.learners:
+                    L.abandon_eval()
+            raise
+        finally:
+            for L in self.learners:
+                L.close()
+            self.pool.close()

@@ -1,0 +1,158 @@
+"""One seed's phases of Algorithm 1 besides the environment steps (:mod:`varp_jax.train.loop`):
+which reward SAC learns from, the feedback session (select pairs, label, store, train the reward model
+with the VARP objective, relabel the replay buffer), the episodes kept for it, the SAC losses checked.
+
+:class:`Phases` is a part of :class:`~varp_jax.train.learner.Trainer` (and of the MJX trainer): its
+methods use the state that ``Trainer.__init__`` and ``Trainer._init_host_side`` set up."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.tree_util import Partial
+
+from varp_jax import reward_model as rm
+from varp_jax import sac
+from varp_jax.entropy import knn_distance
+from varp_jax.labelling.cache import label_cached
+from varp_jax.metrics import misalignment, preference_accuracy
+from varp_jax.preferences import select_queries
+from varp_jax.run_io import NonFiniteError
+from varp_jax.train.seeds import host_device
+
+
+def _segment_keys(seg: dict[str, np.ndarray]) -> list[tuple[int, int, int]]:
+    """``(episode id, start, length)`` of each segment: the preference buffer stores a segment once."""
+    lengths = seg["mask"].sum(axis=1).astype(int)
+    return [(int(e), int(s), int(n)) for e, s, n in zip(seg["ep"], seg["start"], lengths, strict=True)]
+
+
+@jax.jit
+def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: jax.Array) -> jax.Array:
+    """PEBBLE's state-entropy reward of ``obs`` against a fixed sample of stored states."""
+    return knn_distance(obs, full_obs, k=5) / scale
+
+
+class Phases:
+    """Algorithm 1's phases of one seed (see the module doc)."""
+
+    def _phase_reward(self) -> str:
+        """Which reward SAC learns from now: ``true`` (SAC), ``entropy`` (PEBBLE's unsupervised
+        phase) or ``learned``. The unsupervised phase lasts the seed and unsupervised steps, and after
+        them until the first feedback session: that session waits for finished episodes (walker's
+        come at step ``1000 * num_envs``), and until it the reward model is untrained."""
+        if not self.pref_based:
+            return "true"
+        if self.schedule.sessions == 0 and (
+            self.step < self.r.seed_steps + self.r.unsup_steps
+            or self.r.feedback.max_feedback > 0
+        ):
+            return "entropy"
+        return "learned"
+
+    def _relabel_entropy(self) -> None:
+        n = self.replay.size
+        idx = self.rng.choice(n, size=min(n, 10_000), replace=False)
+        full = jnp.asarray(self.replay.get(idx)["next_obs"])
+        sample = knn_distance(full[:2048], full, k=5)
+        scale = jnp.maximum(jnp.std(sample), 1e-8)
+        self.replay.relabel(Partial(_entropy_reward, full, scale))
+
+    def _images(self, extras: dict[str, Any]) -> np.ndarray | None:
+        if self.r.images is None or extras.get("frame") is None:
+            return None
+        if self.r.images == "final":
+            return extras["frame"]
+        from varp_jax.sketch import sketch_episode
+
+        return sketch_episode(extras["frame"], extras["track"], extras["camera"])
+
+    def feedback_session(self) -> None:
+        """Select, label, store, train the reward model, relabel the buffer (Algorithm 1, steps 2-4)."""
+        r = self.r
+        n = self.schedule.num_queries()
+        rule = self.schedule.rule()
+        prob_fn = None if rule == "uniform" else Partial(self._pref_probs, self.reward_state.params)
+        pairs = select_queries(self.store, n, r.feedback, self.rng, prob_fn=prob_fn, rule=rule)
+        queries = pairs.query_pairs(r.task, self.store)
+        for q in queries:
+            q.image_a, q.image_b = self._images(q.meta["extras_a"]), self._images(q.meta["extras_b"])
+        labels = label_cached(self.labeller, queries, pairs, self.out)
+        ret_a, ret_b = pairs.a["true_rewards"].sum(1), pairs.b["true_rewards"].sum(1)
+        stored = self.prefs.add(pairs.a["obs"], pairs.a["act"], pairs.b["obs"], pairs.b["act"], labels,
+                                mask_a=pairs.a["mask"], mask_b=pairs.b["mask"], labeller=self.labeller.name,
+                                true_return_a=ret_a, true_return_b=ret_b, key_a=_segment_keys(pairs.a),
+                                key_b=_segment_keys(pairs.b))
+        self.schedule.record(self.step, n, stored)
+        policy = None
+        if r.lam > 0:
+            policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
+        if len(self.prefs) > 0:
+            pairs_dev, n_pairs = self.prefs.device_arrays()
+            self.reward_state, info = rm.train(self.reward_state, pairs_dev, policy, self._split(),
+                                               r.reward, epochs=r.reward_epochs, n_valid=n_pairs)
+            if not np.isfinite(float(info["loss"])):
+                raise NonFiniteError(f"reward-model loss is {info['loss']} at step {self.step}")
+            self.last_reward_info = {k: float(v) for k, v in info.items()}
+        self.replay.relabel(Partial(self._predict, self.reward_state.params))
+        if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
+            self._reset_critic()
+        self.last_reward_info.update(session_queries=float(n), session_labelled=float(stored),
+                                     label_accuracy=preference_accuracy(labels, ret_a, ret_b))
+
+    def _reset_critic(self) -> None:
+        fresh = sac.init(self._split(), self.obs_dim, self.act_dim, self.r.sac)
+        self.sac_state = self.sac_state.replace(critic_params=fresh.critic_params,
+                                                target_critic_params=fresh.target_critic_params,
+                                                critic_opt=fresh.critic_opt)
+
+    def reward_metrics(self) -> dict[str, float]:
+        """Reward-model accuracy on 64 freshly drawn pairs of stored episodes (held-out pairs, not
+        held-out episodes) and misalignment on pairs of the 10 most recent episodes."""
+        if not self.pref_based or len(self.store) < 4:
+            return {}
+        pred = Partial(self._predict, self.reward_state.params)
+        out = {}
+        length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
+        for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
+            rng = self.metrics_rng
+            ia, ib = rng.integers(lo, len(self.store), 64), rng.integers(lo, len(self.store), 64)
+            sa, sb = self.store._segments(ia, length, rng), self.store._segments(ib, length, rng)
+            mis = misalignment(pred, (sa["obs"], sa["act"], sa["mask"]), (sb["obs"], sb["act"], sb["mask"]),
+                               (sa["true_rewards"].sum(1), sb["true_rewards"].sum(1)))
+            out[name] = 1.0 - mis if name == "reward_acc_heldout" else mis
+        return out
+
+    def _end_episode(self, rec) -> None:
+        extras = {"track": rec.track}
+        if rec.frame is not None:
+            extras.update(frame=rec.frame, camera=rec.camera)
+        self.store.add(rec.extras["obs"][:-1], rec.extras["actions"], rec.rewards,
+                       bool(rec.success), extras)
+        obs, act = jnp.asarray(rec.extras["obs"][:-1]), jnp.asarray(rec.extras["actions"])
+        learned = self._predict(self.reward_state.params, obs, act).sum()  # a float when logged
+        self.recent.append({"return": rec.true_return, "success": rec.success, "learned_return": learned})
+        self.recent = self.recent[-20:]
+        self.episodes += 1
+
+    def _refresh_host_actor(self) -> None:
+        """The host actor's parameters <- the current policy's (waits for the SAC call that made them)."""
+        if self.r.host_actor:
+            # a copy even where the host IS the default device: SAC calls donate their state
+            self.actor_host = jax.device_put(self.sac_state.actor_params, host_device(), may_alias=False)
+            self.actor_host_step = int(self.sac_state.step)  # the SAC updates the host actor has seen
+
+    def collect_updates(self) -> None:
+        """Wait for the SAC call still on the device (if any), check its losses (a non-finite one
+        stops the run) and bring the host actor up to date."""
+        m, self._sac_pending = self._sac_pending, None
+        if m is None:
+            return
+        info = {k: float(v) for k, v in m._asdict().items()}
+        if not all(np.isfinite(v) for v in info.values()):
+            raise NonFiniteError(f"SAC loss is not finite at step {self.step} ({self.out}): {info}")
+        self.sac_info = info
+        self._refresh_host_actor()
