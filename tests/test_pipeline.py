@@ -1,4 +1,4 @@
-"""End-to-end tests of the training pipeline (``experiments/run.py`` + ``varp_jax/train.py``).
+"""End-to-end tests of the training pipeline (``experiments/run.py`` + ``varp_jax/train/``).
 
 Runs are tiny (``--small``, DMC cheetah, 3000 steps, one evaluation episode) and run in this process
 where possible, with the same shapes, so JAX's compile cache is shared between the tests. With two
@@ -25,7 +25,8 @@ import tyro
 from experiments import run as run_cli
 from varp_jax import run_io
 from varp_jax.config import RunConfig
-from varp_jax.run_io import Checkpointer, NonFiniteError, make_labeller
+from varp_jax.labelling.factory import make_labeller
+from varp_jax.run_io import Checkpointer, NonFiniteError
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 3000  # also sizes the replay buffer: keep it equal in every in-process run (shared compiles)
@@ -151,6 +152,62 @@ def test_log_frequency_does_not_change_the_run(run_method, tmp_path: Path) -> No
         read_jsonl(out_b / "eval.jsonl")[-1]["eval_return"], rel=1e-4)
 
 
+# ---------------------------------------------------------------------------------------------- recorded runs
+DATA = Path(__file__).resolve().parent / "data"  # written by tests/data/record_small_runs.py
+
+
+def clock_free(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` without the keys that measure wall-clock time (``time``, ``steps_per_s``, ``time_*``)."""
+    return {k: v for k, v in row.items() if k not in ("time", "steps_per_s") and not k.startswith("time_")}
+
+
+def rows_of(out: Path, **tag: Any) -> list[dict[str, Any]]:
+    """The metrics then evaluation rows of the run in ``out``, without their clocks, tagged."""
+    return [{**tag, "kind": kind, **clock_free(r)} for kind in ("metrics", "eval")
+            for r in run_io.read_jsonl(out / f"{kind}.jsonl")]
+
+
+def assert_same_rows(got: list[dict[str, Any]], want: list[dict[str, Any]]) -> None:
+    """The same rows with the same keys: ints, strings and flags exactly, floats to 1e-6 relative
+    (the runs are bit-identical from process to process on one machine; the tolerance only absorbs
+    another CPU's last bits)."""
+    assert [(r["kind"], r["step"]) for r in got] == [(r["kind"], r["step"]) for r in want]
+    for g, w in zip(got, want, strict=True):
+        assert set(g) == set(w), (w["kind"], w["step"], set(g) ^ set(w))
+        for k, v in w.items():
+            if isinstance(v, float):
+                assert g[k] == pytest.approx(v, rel=1e-6, abs=1e-12), (w["kind"], w["step"], k)
+            else:
+                assert g[k] == v and type(g[k]) is type(v), (w["kind"], w["step"], k)
+
+
+@pytest.mark.parametrize("method", ("pebble", "varp"))
+def test_a_small_run_gives_the_recorded_rows(run_method, method: str) -> None:
+    """The rows of a ``--small`` run are those recorded before ``varp_jax/train.py`` became a package
+    (the same seed, scripted teacher, CPU): the layout changed, the run did not."""
+    want = [r for r in run_io.read_jsonl(DATA / "small_runs.jsonl") if r["method"] == method]
+    assert {r["kind"] for r in want} == {"metrics", "eval"} and any("loss" in r for r in want)
+    out, _ = run_method(method)
+    assert_same_rows(rows_of(out, method=method), want)
+
+
+def test_a_checkpoint_of_an_earlier_version_resumes(tmp_path: Path) -> None:
+    """A run directory left at its step-2,000 checkpoint by the code before the package split (after the
+    first feedback session) resumes, finishes, and writes the rows that the uninterrupted run wrote."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(DATA / "old_checkpoint", out)
+    labels = (out / "labels.jsonl").read_text()
+    summary = run_cli.main(small_cfg(out, "varp", steps=2500, checkpoint_every=2000, resume=True))
+    assert summary["steps"] == 2500 and summary["labels_used"] > 0
+    events = [(e["step"], e["event"]) for e in read_jsonl(out / "events.jsonl")]
+    assert (2000, "resumed") in events and (2000, "episodes_restored") in events
+    assert (out / "checkpoints" / "LATEST").read_text().strip() == "step_000002500"
+    assert_same_rows(rows_of(out), run_io.read_jsonl(DATA / "old_checkpoint_rows.jsonl"))
+    assert (out / "labels.jsonl").read_text() == labels  # its labels were re-used, none asked again
+
+
 # ---------------------------------------------------------------------------------------------- resume
 def test_resume_after_sigkill(tmp_path: Path) -> None:
     out = tmp_path / "run"
@@ -187,10 +244,10 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     # a second run without --resume is refused; with it, it continues from the checkpoint
     with pytest.raises(SystemExit, match="--resume"):
         run_cli.check(small_cfg(out, "varp", checkpoint_every=500))
-    from varp_jax import train
+    from varp_jax.labelling import factory
 
     asked: list[int] = []
-    real_make = run_io.make_labeller
+    real_make = factory.make_labeller
 
     def counting_make(r: Any, o: Path) -> Any:
         teacher = real_make(r, o)
@@ -204,7 +261,7 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
         return teacher
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(train, "make_labeller", counting_make)
+    mp.setattr(factory, "make_labeller", counting_make)  # the trainer builds its labeller here
     try:
         summary = run_cli.main(small_cfg(out, "varp", checkpoint_every=500, resume=True))
     finally:
@@ -247,11 +304,11 @@ def test_resume_without_checkpoint_starts_over_cleanly(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- NaN guard
 def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    from varp_jax import train
+    from varp_jax import sac, train
 
     out = tmp_path / "run"
     latest = out / "checkpoints" / "LATEST"
-    real = train.sac.update_many
+    real = sac.update_many
 
     def poisoned(state, data, key, cfg, num_steps=1):
         state, m = real(state, data, key, cfg, num_steps)
@@ -259,7 +316,7 @@ def test_nonfinite_loss_stops_and_keeps_last_checkpoint(tmp_path: Path,
             m = m._replace(critic_loss=m.critic_loss * np.nan)
         return state, m
 
-    monkeypatch.setattr(train.sac, "update_many", poisoned)
+    monkeypatch.setattr(sac, "update_many", poisoned)  # the one-seed call of update_on_devices
     r = train.resolve(small_cfg(out, "sac", checkpoint_every=1000))
     trainer = train.Trainer(r)
     with pytest.raises(NonFiniteError, match=r"SAC loss is not finite at step \d+.*critic_loss.*nan"):
@@ -614,22 +671,22 @@ def test_resume_mid_episode_continues_the_episodes_exactly(run_method, tmp_path:
     progress at the checkpoint complete with their full 1000 steps), preferences and final env states."""
     import pickle
 
-    from varp_jax import train
     from varp_jax.run_io import RunInterrupted
+    from varp_jax.train import loop
 
     out_a, _ = run_method("pebble")
     out = tmp_path / "run"
-    real_stop = train._stop_if_asked
+    real_stop = loop.stop_if_asked
 
     def stop_at_1500(learners: list, stop: Any) -> None:
         if learners[0].step >= 1500 and stop.signame is None:
             stop.signame = "SIGINT"  # as GracefulStop records a Ctrl-C
         real_stop(learners, stop)
 
-    monkeypatch.setattr(train, "_stop_if_asked", stop_at_1500)
+    monkeypatch.setattr(loop, "stop_if_asked", stop_at_1500)
     with pytest.raises(RunInterrupted):
         run_cli.main(small_cfg(out))
-    monkeypatch.setattr(train, "_stop_if_asked", real_stop)
+    monkeypatch.setattr(loop, "stop_if_asked", real_stop)
     ckpt = out / "checkpoints" / "step_000001500" / "host.pkl"
     with open(ckpt, "rb") as f:
         mid = pickle.load(f)
