@@ -97,6 +97,15 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def save(rows: list[dict], out: Path, steps: int) -> None:
+    """Write ``summary.json`` (rows, schedule, task) and ``table.md`` under ``out``; print the table."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(dict(rows=rows, schedule={**SCHEDULE, "steps": steps},
+                                                      task="examples/custom_task.py PointMass"), indent=2))
+    (out / "table.md").write_text(table(rows))
+    print(table(rows))
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--forms", nargs="+", default=list(AGENT_TERMS),
@@ -125,12 +134,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         shutil.rmtree(runs)
     rows = [run_method("pebble", "paper", 0.0, a.seeds, runs, steps=a.steps)]
     rows += [run_method(f, f, lams[f], a.seeds, runs, steps=a.steps) for f in a.forms]
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(dict(rows=rows, schedule={**SCHEDULE, "steps": a.steps},
-                                                      task="examples/custom_task.py PointMass"), indent=2))
-    (out / "table.md").write_text(table(rows))
-    print(table(rows))
+    save(rows, Path(a.out), a.steps)
     return rows
 
 

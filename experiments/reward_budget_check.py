@@ -15,11 +15,10 @@ session and 39 in the tenth), all seeds in one process, against PEBBLE with toda
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 from pathlib import Path
 
-from experiments.agent_term_check import SCHEDULE, run_method, table
+from experiments.agent_term_check import SCHEDULE, run_method, save
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -42,12 +41,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for i, (name, over) in enumerate(variants):
         row = run_method(f"v{i}", "paper", 0.0, a.seeds, runs, steps=a.steps, **over)
         rows.append({**row, "method": name, "overrides": over})
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(dict(rows=rows, schedule={**SCHEDULE, "steps": a.steps},
-                                                      task="examples/custom_task.py PointMass"), indent=2))
-    (out / "table.md").write_text(table(rows))
-    print(table(rows))
+    save(rows, Path(a.out), a.steps)
     return rows
 
 
