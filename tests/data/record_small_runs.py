@@ -5,6 +5,8 @@ the fixtures pin what the code gave when they were written.
 * ``small_runs.jsonl``: the metrics and evaluation rows of the ``--small`` cheetah runs of
   ``test_pipeline.small_cfg`` (pebble and varp, scripted teacher, seed 0, CPU), without the wall-clock
   keys (``time``, ``steps_per_s``, ``time_*``).
+* ``recorded_on.json``: the machine they were recorded on (CPU model, vector units, jax version); the
+  floats are compared only on a machine like it.
 * ``old_checkpoint/``: the run directory of a varp run of 2,500 steps as it stood at its checkpoint at
   step 2,000 (after the first feedback session), and ``old_checkpoint_rows.jsonl``: the rows that the
   uninterrupted run wrote, to the end.
@@ -26,8 +28,9 @@ CKPT_STEPS, CKPT_AT = 2500, 2000
 def main() -> None:
     sys.path.insert(0, str(REPO))
     from experiments import run as run_cli
-    from tests.test_pipeline import rows_of, small_cfg
+    from tests.test_pipeline import machine, rows_of, small_cfg
 
+    (HERE / "recorded_on.json").write_text(json.dumps(machine()) + "\n")
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
         for method in ("pebble", "varp"):
