@@ -2,9 +2,25 @@
 # One command that runs the checks: ruff, then the fast test suite (slow learning tests are
 # deselected by default; run them with `bash scripts/test.sh -m slow`). Extra args go to pytest.
 # It prints the 15 slowest tests at the end (CI must stay well inside 90 minutes on 2 cores).
+#
+# With no args the suite runs in two pytest processes: the files before tests/test_sketch.py, then
+# tests/test_sketch.py and the files after it. In one process MuJoCo's offscreen renderer aborts the
+# interpreter in test_sketch.py's first render once the ~230 tests before it have run (reproduced on
+# the 2-core CPU machine with EGL; test_sketch.py and the files after it pass in a process of their
+# own). A fresh process for the rendering tests keeps CI meaningful until that is found.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=python3; [ -x .venv/bin/python ] && PY=.venv/bin/python
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 "$PY" -m ruff check .
-"$PY" -m pytest -q -p no:cacheprovider --durations=15 "$@"  # the 15 slowest, to watch CI time
+if [ $# -gt 0 ]; then
+  exec "$PY" -m pytest -q -p no:cacheprovider --durations=15 "$@"  # the 15 slowest, to watch CI time
+fi
+early=(); late=()
+for f in tests/test_*.py; do
+  if [[ "$f" < tests/test_sketch.py ]]; then early+=("$f"); else late+=("$f"); fi
+done
+rc=0
+"$PY" -m pytest -q -p no:cacheprovider --durations=15 "${early[@]}" || rc=$?
+"$PY" -m pytest -q -p no:cacheprovider --durations=15 "${late[@]}" || rc=$((rc ? rc : $?))
+exit "$rc"
