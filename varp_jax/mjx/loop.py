@@ -46,7 +46,7 @@ from varp_jax.mjx.buffers import Carry, init_carry, relabel_ring, seed_of, set_s
 from varp_jax.mjx.chunks import eval_rollout, run_chunks
 from varp_jax.mjx.envs import make_mjx_task, max_resets, set_state, stagger_offsets
 from varp_jax.mjx.episodes import EpisodeReader
-from varp_jax.run_io import GracefulStop, NonFiniteError, RunInterrupted
+from varp_jax.run_io import GracefulStop, NonFiniteError
 from varp_jax.train import loop as cpu_loop
 from varp_jax.train.learner import Trainer
 from varp_jax.train.progress import progress_bar
@@ -371,13 +371,4 @@ class MJXSeedsTrainer:
             raise
 
     def run(self) -> list[dict[str, Any]]:
-        try:
-            return run_mjx(self.learners)
-        except KeyboardInterrupt as e:
-            if not isinstance(e, RunInterrupted):  # stopped at once (see Trainer.run)
-                for L in self.learners:
-                    L.abandon_eval()
-            raise
-        finally:
-            for L in self.learners:
-                L.close()
+        return cpu_loop.run_then_close(self.learners, lambda: run_mjx(self.learners))

@@ -254,14 +254,5 @@ class MultiSeedTrainer:
         self.learners = [Trainer(r, pool=self.pool, device=dev) for r, dev in zip(rs, devices, strict=True)]
 
     def run(self) -> list[dict[str, Any]]:
-        try:
-            return loop.run_learners(self.learners, self.pool)
-        except KeyboardInterrupt as e:
-            if not isinstance(e, RunInterrupted):  # stopped at once (see Trainer.run)
-                for L in self.learners:
-                    L.abandon_eval()
-            raise
-        finally:
-            for L in self.learners:
-                L.close()
-            self.pool.close()
+        return loop.run_then_close(self.learners, lambda: loop.run_learners(self.learners, self.pool),
+                                   also=self.pool.close)

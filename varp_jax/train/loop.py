@@ -8,6 +8,7 @@ objects; the MJX loop (:mod:`varp_jax.mjx.loop`) shares :func:`resume_together` 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax.numpy as jnp
@@ -54,6 +55,25 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
         bar.close()
     wall = time.time() - t0
     return [{"steps": L.step, "wall_s": wall, **L._row(L.sac_info, 0.0)} for L in learners]
+
+
+def run_then_close(learners: list[Trainer], body: Callable[[], Any], *,
+                   also: Callable[[], None] | None = None) -> Any:
+    """``body()`` for several seeds' learners, then every learner closed (and ``also``, e.g. the shared
+    pool), whatever happened. A stop at once (a ``KeyboardInterrupt`` that is not the checkpointed
+    :class:`RunInterrupted`) first abandons the learners' pending evaluations (see ``Trainer.run``)."""
+    try:
+        return body()
+    except KeyboardInterrupt as e:
+        if not isinstance(e, RunInterrupted):
+            for L in learners:
+                L.abandon_eval()
+        raise
+    finally:
+        for L in learners:
+            L.close()
+        if also is not None:
+            also()
 
 
 def start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:
