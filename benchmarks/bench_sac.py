@@ -133,6 +133,35 @@ def bench_seeds(cfg: sac.SACConfig, obs_dim: int, act_dim: int, seeds: list[int]
     return rows
 
 
+def profile_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, k: int, out_dir: str,
+                    calls: int = 3) -> dict:
+    """Trace ``calls`` fused ``update_many`` calls of ``k`` steps and print the kernels by device time
+    (:mod:`benchmarks.profile`); the summary, with the updates/s measured inside the trace."""
+    from benchmarks.profile import top_kernels, trace
+
+    data = _data(jax.random.key(0), obs_dim, act_dim, capacity=100_000)
+    holder = {"state": sac.init(jax.random.key(1), obs_dim, act_dim, cfg)}
+
+    def fused() -> None:
+        s, _ = sac.update_many(holder["state"], data, jax.random.key(2), cfg, num_steps=k)
+        holder["state"] = jax.block_until_ready(s)
+
+    t0 = time.perf_counter()
+    path = trace(fused, out_dir, repeats=calls)
+    wall = time.perf_counter() - t0
+    summary = top_kernels(path, top=15)
+    updates = calls * k
+    summary.update(setting=name, K=k, calls=calls, trace=str(path),
+                   device_us_per_update=summary["total_us"] / updates)
+    print(f"\nprofile of {name}, update_many K = {k}, {calls} calls ({wall:.1f} s with warm-up and "
+          f"tracing): {summary['events']} events on {summary['process']}, "
+          f"{summary['total_us'] / updates:.1f} us of device time per update")
+    print_table([{"kernel": r["name"][:70], "count_per_update": r["count"] / updates,
+                  "total_ms": r["total_us"] / 1e3, "mean_us": r["mean_us"], "share": r["share"]}
+                 for r in summary["kernels"]], "top kernels by device time")
+    return summary
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--full", action="store_true", help="real network/batch sizes, K up to 1000")
@@ -141,6 +170,10 @@ def main() -> None:
     p.add_argument("--unroll", type=int, nargs="*", default=[1],
                    help="SACConfig.scan_unroll values to time (each K >= the value)")
     p.add_argument("--no-seeds", action="store_true", help="skip the 1-vs-5-seeds table")
+    p.add_argument("--profile", nargs="?", const="runs/benchmarks/profile_sac", default=None, metavar="DIR",
+                   help="also trace the first setting's update_many at the largest K with jax.profiler "
+                        "into DIR and print its top kernels by device time")
+    p.add_argument("--only-profile", action="store_true", help="with --profile: skip the timing tables")
     args = p.parse_args()
     if args.full:
         settings = {"metaworld": (sac.sac_preset("metaworld"), 39, 4),
@@ -152,16 +185,17 @@ def main() -> None:
         ks, repeats = args.ks or [1, 10, 100], 3
     rows = []
     for name, (cfg, o, a) in settings.items():
-        if args.settings and name not in args.settings:
+        if args.only_profile or (args.settings and name not in args.settings):
             continue
         rows += bench_setting(name, cfg, o, a, ks, repeats, tuple(args.unroll))
         print_table(rows, "SAC updates/s (best of repeats, after warm-up)")
-    name, (cfg, o, a) = next(iter(settings.items()))
-    seeds = [] if args.no_seeds else bench_seeds(cfg, o, a, [1, 5], k=100 if args.full else 10,
-                                                 capacity=1_000_000 if args.full else 10_000)
+    name, (cfg, o, a) = next((n, v) for n, v in settings.items() if not args.settings or n in args.settings)
+    seeds = [] if args.no_seeds or args.only_profile else bench_seeds(
+        cfg, o, a, [1, 5], k=100 if args.full else 10, capacity=1_000_000 if args.full else 10_000)
     if seeds:
         print_table(seeds, f"--seeds on one device ({name} sizes, 16 envs per seed)")
-    write_json("bench_sac", rows, full=args.full, seeds=seeds)
+    prof = profile_setting(name, cfg, o, a, max(ks), args.profile) if args.profile else None
+    write_json("bench_sac", rows, full=args.full, seeds=seeds, profile=prof)
 
 
 if __name__ == "__main__":
