@@ -152,6 +152,31 @@ def test_log_frequency_does_not_change_the_run(run_method, tmp_path: Path) -> No
         read_jsonl(out_b / "eval.jsonl")[-1]["eval_return"], rel=1e-4)
 
 
+def test_async_feedback_gives_the_same_rows(run_method, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--async-feedback`` changes only when the host waits for a session's reward training. Here the
+    training is made to look unfinished until something must wait for it (the next session, a
+    checkpoint, the end), so every row due meanwhile takes the deferred path: the rows are still
+    those of the run without the option."""
+    from varp_jax.train import phases
+
+    out_a, _ = run_method("varp")
+    deferred = []
+    settle = phases.Phases.settle_reward
+
+    def counting(self, wait: bool = True) -> bool:
+        done = settle(self, wait)
+        deferred.append(not done)
+        return done
+
+    monkeypatch.setattr(phases.Phases, "reward_ready", lambda self: False)
+    monkeypatch.setattr(phases.Phases, "settle_reward", counting)
+    out_b = tmp_path / "async-feedback"
+    run_cli.main(small_cfg(out_b, "varp", async_feedback=True))
+    assert sum(deferred) > 0
+    assert rows_of(out_b) == rows_of(out_a) and len(rows_of(out_a)) > 5
+
+
 # ---------------------------------------------------------------------------------------------- recorded runs
 DATA = Path(__file__).resolve().parent / "data"  # written by tests/data/record_small_runs.py
 

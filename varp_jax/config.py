@@ -99,6 +99,13 @@ class RunConfig:
     evaluated policy is the host actor's copy at the evaluation's step, so the eval rows are the same
     as without it. A checkpoint waits for an evaluation in flight; the last step's runs in the foreground.
     With --backend mjx it needs --mjx-eval host (the default), which evaluates a host copy of the policy."""
+    async_feedback: bool = False
+    """Do not wait for a feedback session's reward training: its device calls (training, then the
+    relabel of the buffer) are queued and the host goes on stepping the environments meanwhile; SAC's
+    next call runs after them on the device, so it learns on the new reward as it would without this
+    option, and the run's rows are the same. What waits: the metrics row due at the session's step
+    (written once the training is done; the checks of its loss too), the next session and checkpoints.
+    CPU backend only."""
     eval_every: int | None = None
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10

@@ -128,6 +128,7 @@ class Checkpointing:
         self.finish_eval()  # the eval rows of earlier steps are written before it
         self._timed("eval", tc)
         self.collect_updates()  # a checkpoint holds no unchecked SAC state (the NaN guard)
+        self.settle_reward()  # nor an unchecked reward model; the rows before it are written
         latest = self.ckpt.latest()
         if latest is not None and latest.name == f"step_{self.step:09d}":
             return latest

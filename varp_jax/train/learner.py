@@ -177,6 +177,8 @@ class Trainer(Phases, Evaluation, Checkpointing):
         earlier)."""
         r = self.r
         n = self.step - prev if prev is not None else r.num_envs
+        if self._reward_pending is not None:  # --async-feedback: the last session's results, once ready
+            self.settle_reward(wait=False)
         if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
             tc = time.perf_counter()
             with self._doing(f"the feedback session at step {self.step:,}"):
@@ -192,11 +194,23 @@ class Trainer(Phases, Evaluation, Checkpointing):
         return self.step // every != (self.step - n) // every or self.step >= self.r.steps
 
     def log_row(self, sac_info: dict[str, float], t0: float, s0: int, bar) -> None:
-        """The metrics row of this step (``metrics.jsonl``, TensorBoard, the progress bar's summary)."""
-        row = self._row(sac_info, (self.step - s0) / max(time.time() - t0, 1e-9))
-        self.log.write("metrics", row)
-        if bar is not None:
-            bar.set_postfix_str(postfix(row))
+        """The metrics row of this step (``metrics.jsonl``, TensorBoard, the progress bar's summary).
+        While a session's reward training is still running (``--async-feedback``) the row's host figures
+        are taken now and its reward figures (the new model's) when the training is done."""
+        sps = (self.step - s0) / max(time.time() - t0, 1e-9)
+
+        def write(row: dict[str, Any]) -> None:
+            self.log.write("metrics", row)
+            if bar is not None:
+                bar.set_postfix_str(postfix(row))
+
+        if self.settle_reward(wait=False):
+            write(self._row(sac_info, sps))
+            return
+        head, tail = self._row_host(sac_info, sps)
+        prefs, segs = self._row_prefs_host(), self._metric_segments()
+        self._rows_pending = (self._rows_pending or []) + [
+            lambda: write({**head, **prefs(self.last_reward_info, self._reward_metrics_of(segs)), **tail})]
 
     def evaluate_and_checkpoint(self, eval_due: bool, ckpt_due: bool) -> None:
         """The evaluation and the checkpoint due at this step. With ``--async-eval`` (but not at the
@@ -223,23 +237,35 @@ class Trainer(Phases, Evaluation, Checkpointing):
         return self._stop.doing(what) if self._stop is not None else contextlib.nullcontext()
 
     def _row(self, sac_info: dict[str, float], sps: float) -> dict[str, Any]:
+        head, tail = self._row_host(sac_info, sps)
+        return {**head, **self._row_prefs_host()(self.last_reward_info, self.reward_metrics()), **tail}
+
+    def _row_host(self, sac_info: dict[str, float], sps: float) -> tuple[dict[str, Any], dict[str, Any]]:
+        """A metrics row's figures before and after the reward model's: the step, episodes and their
+        returns; the SAC losses and the timers (copied now)."""
         rec = self._recent_on_host()[-10:]
-        row: dict[str, Any] = {"step": self.step, "episodes": self.episodes, "steps_per_s": sps}
+        head: dict[str, Any] = {"step": self.step, "episodes": self.episodes, "steps_per_s": sps}
         if rec:
-            row["episode_return"] = float(np.mean([e["return"] for e in rec]))
-            row["learned_return"] = float(np.mean([e["learned_return"] for e in rec]))
+            head["episode_return"] = float(np.mean([e["return"] for e in rec]))
+            head["learned_return"] = float(np.mean([e["learned_return"] for e in rec]))
             if rec[0]["success"] is not None:
-                row["success"] = float(np.mean([bool(e["success"]) for e in rec]))
-        if self.pref_based:
-            row.update(labels_used=len(self.prefs), queries=self.schedule.total_feedback,
-                       **self.last_reward_info, **self.reward_metrics())
-            stats = getattr(self.labeller, "stats", None)
-            if callable(stats):
-                st = stats()
-                row.update(vlm_cost_usd=float(st.get("cost_usd", 0.0)), vlm_requests=st.get("requests", 0))
-        row.update({f"sac_{k}": v for k, v in sac_info.items()})
-        row.update({f"time_{k}": v for k, v in self.timers.items()})
-        return row
+                head["success"] = float(np.mean([bool(e["success"]) for e in rec]))
+        tail = {f"sac_{k}": v for k, v in sac_info.items()}
+        tail.update({f"time_{k}": v for k, v in self.timers.items()})
+        return head, tail
+
+    def _row_prefs_host(self) -> Any:
+        """``f(reward_info, reward_metrics) -> dict``: a metrics row's preference figures, with the
+        label counts and the VLM's cost taken now."""
+        if not self.pref_based:
+            return lambda info, metrics: {}
+        now: dict[str, Any] = dict(labels_used=len(self.prefs), queries=self.schedule.total_feedback)
+        stats = getattr(self.labeller, "stats", None)
+        vlm: dict[str, Any] = {}
+        if callable(stats):
+            st = stats()
+            vlm = dict(vlm_cost_usd=float(st.get("cost_usd", 0.0)), vlm_requests=st.get("requests", 0))
+        return lambda info, metrics: {**now, **info, **metrics, **vlm}
 
 
 class MultiSeedTrainer:

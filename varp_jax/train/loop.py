@@ -51,6 +51,7 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
             step_loop(learners, pool, obs, k_steps, t0, s0, bar, stop)
         for L in learners:
             L.collect_updates()
+            L.settle_reward()
     finally:
         bar.close()
     wall = time.time() - t0

@@ -71,8 +71,11 @@ class Phases:
         return sketch_episode(extras["frame"], extras["track"], extras["camera"])
 
     def feedback_session(self) -> None:
-        """Select, label, store, train the reward model, relabel the buffer (Algorithm 1, steps 2-4)."""
+        """Select, label, store, train the reward model, relabel the buffer (Algorithm 1, steps 2-4).
+        With ``--async-feedback`` the training and relabel are left running on the device
+        (:meth:`settle_reward` reads their results)."""
         r = self.r
+        self.settle_reward()  # the session before: its results first (its rows are written in order)
         n = self.schedule.num_queries()
         rule = self.schedule.rule()
         prob_fn = None if rule == "uniform" else Partial(self._pref_probs, self.reward_state.params)
@@ -90,18 +93,51 @@ class Phases:
         policy = None
         if r.lam > 0:
             policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
+        info = None
         if len(self.prefs) > 0:
             pairs_dev, n_pairs = self.prefs.device_arrays()
             self.reward_state, info = rm.train(self.reward_state, pairs_dev, policy, self._split(),
                                                r.reward, epochs=r.reward_epochs, n_valid=n_pairs)
-            if not np.isfinite(float(info["loss"])):
-                raise NonFiniteError(f"reward-model loss is {info['loss']} at step {self.step}")
-            self.last_reward_info = {k: float(v) for k, v in info.items()}
+        host = dict(session_queries=float(n), session_labelled=float(stored),
+                    label_accuracy=preference_accuracy(labels, ret_a, ret_b))
+        self._reward_pending = (self.step, info, host)
+        if not r.run.async_feedback:
+            self.settle_reward()  # the loss is checked before the buffer is relabelled with it
         self.replay.relabel(Partial(self._predict, self.reward_state.params))
         if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
             self._reset_critic()
-        self.last_reward_info.update(session_queries=float(n), session_labelled=float(stored),
-                                     label_accuracy=preference_accuracy(labels, ret_a, ret_b))
+
+    #: ``(step, training info, host figures)`` of a session whose reward training is not yet read
+    _reward_pending: tuple[int, dict | None, dict[str, float]] | None = None
+    #: ``--async-feedback``: metrics rows waiting for that training (see ``Trainer.log_row``)
+    _rows_pending: list | None = None
+
+    def reward_ready(self) -> bool:
+        """Whether the last session's reward training has finished on the device (or there is none)."""
+        p = self._reward_pending
+        return p is None or p[1] is None or all(
+            x.is_ready() for x in jax.tree_util.tree_leaves(p[1]) if isinstance(x, jax.Array))
+
+    def settle_reward(self, wait: bool = True) -> bool:
+        """Read the last session's reward-training results (waiting for them unless ``wait=False``, then
+        only when they are ready): check its loss (a non-finite one stops the run), set
+        ``last_reward_info``, and write the metrics rows that waited for it. Whether nothing is left."""
+        if self._reward_pending is None:
+            return True
+        if not wait and not self.reward_ready():
+            return False
+        step, info, host = self._reward_pending
+        self._reward_pending = None
+        if info is not None:
+            vals = {k: float(v) for k, v in info.items()}
+            if not np.isfinite(vals["loss"]):
+                raise NonFiniteError(f"reward-model loss is {vals['loss']} at step {step}")
+            self.last_reward_info = vals
+        self.last_reward_info.update(host)
+        rows, self._rows_pending = self._rows_pending or [], None
+        for finish in rows:
+            finish()
+        return True
 
     def _reset_critic(self) -> None:
         fresh = sac.init(self._split(), self.obs_dim, self.act_dim, self.r.sac)
@@ -112,15 +148,26 @@ class Phases:
     def reward_metrics(self) -> dict[str, float]:
         """Reward-model accuracy on 64 freshly drawn pairs of stored episodes (held-out pairs, not
         held-out episodes) and misalignment on pairs of the 10 most recent episodes."""
+        return self._reward_metrics_of(self._metric_segments())
+
+    def _metric_segments(self) -> list[tuple[str, dict, dict]]:
+        """The pairs :meth:`reward_metrics` scores, drawn now (host arrays): 64 of all stored episodes,
+        64 of the 10 most recent."""
         if not self.pref_based or len(self.store) < 4:
-            return {}
-        pred = Partial(self._predict, self.reward_state.params)
-        out = {}
+            return []
+        out = []
         length = self.r.feedback.segment_length if self.r.feedback.segment_kind == "window" else None
         for name, lo in (("reward_acc_heldout", 0), ("misalignment", max(0, len(self.store) - 10))):
             rng = self.metrics_rng
             ia, ib = rng.integers(lo, len(self.store), 64), rng.integers(lo, len(self.store), 64)
-            sa, sb = self.store._segments(ia, length, rng), self.store._segments(ib, length, rng)
+            out.append((name, self.store._segments(ia, length, rng), self.store._segments(ib, length, rng)))
+        return out
+
+    def _reward_metrics_of(self, segs: list[tuple[str, dict, dict]]) -> dict[str, float]:
+        """:meth:`reward_metrics` of the pairs ``segs`` under the current reward model."""
+        pred = Partial(self._predict, self.reward_state.params)
+        out = {}
+        for name, sa, sb in segs:
             mis = misalignment(pred, (sa["obs"], sa["act"], sa["mask"]), (sb["obs"], sb["act"], sb["mask"]),
                                (sa["true_rewards"].sum(1), sb["true_rewards"].sum(1)))
             out[name] = 1.0 - mis if name == "reward_acc_heldout" else mis

@@ -129,6 +129,9 @@ def resolve(cfg: RunConfig) -> Resolved:
                          "--mjx-eval host (the default), not device")
     if cfg.async_eval and cfg.backend != "mjx" and not host_actor:
         raise ValueError("--async-eval evaluates the host actor's copy of the policy: add --host-actor")
+    if cfg.async_feedback and cfg.backend == "mjx":
+        raise ValueError("--async-feedback overlaps the host's environment steps with the reward training: "
+                         "it applies to the CPU backend (the MJX loop steps its environments on the device)")
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task.replace(':', '_').replace('/', '_')}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
