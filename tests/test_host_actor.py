@@ -208,6 +208,11 @@ def test_async_eval_needs_the_host_actor(tmp_path: Path) -> None:
         resolve(small_cfg(tmp_path, "sac", async_eval=True, host_actor=False))
 
 
+def test_async_feedback_is_for_the_cpu_backend(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--async-feedback .* CPU backend"):
+        resolve(small_cfg(tmp_path, "varp", async_feedback=True, backend="mjx"))
+
+
 def test_several_seeds_async_resumed_mid_episode_equal_the_run_without_interruption(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """``--seeds 2`` with the host actor and async updates, interrupted at step 1500 (mid-episode) and
