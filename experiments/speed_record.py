@@ -2,10 +2,11 @@
 
 ``python -m experiments.speed_record record RUN_DIR --name NAME`` writes ``results/speed/NAME.json``: one
 object with the run's task, method, steps, ``loop_s`` (the training loop's wall seconds in the process
-that finished it, from ``summary.json``; the loop's own JIT compiles are inside it, the install, imports
-and pool start are not), the stage seconds (the loop's timers), the options that change the speed, the
-learning figures at the end, the hardware (card, cores), the commit and the date. Run it on the machine
-that ran the run, right after it (the hardware is read there).
+that finished it, from ``summary.json``, plus those of earlier processes of a resumed run; the loop's
+own JIT compiles are inside it, the install, imports and pool start are not), the stage seconds (the
+loop's timers), the options that change the speed, the learning figures at the end, the hardware
+(card, cores), the commit and the date. Run it on the machine that ran the run, right after it (the
+hardware is read there).
 
 ``python -m experiments.speed_record table [results/speed]`` prints the markdown stage table of every
 record (docs/results.md's speed section is made from it).
@@ -51,6 +52,30 @@ def _last(path: Path) -> dict[str, Any]:
     return rows[-1] if rows else {}
 
 
+def _processes(run_dir: Path, summary: dict[str, Any]) -> tuple[float, dict[str, float], int]:
+    """Loop seconds and stage seconds summed over the processes of a run that was stopped and resumed
+    (``events.jsonl``'s ``resumed`` steps). The last process's are ``summary.json``'s; an earlier one's
+    come from its last metrics row (its timers, and its wall time as its steps over its ``steps_per_s``),
+    so the steps between that row and the stop (under ``log_every``) are not counted."""
+    from varp_jax.run_io import read_jsonl
+
+    starts = [0] + sorted(int(e["step"]) for e in read_jsonl(run_dir / "events.jsonl")
+                          if e.get("event") == "resumed")
+    loop_s = float(summary["wall_s"])
+    stages = {k: float(summary[f"time_{k}"]) for k in STAGES if f"time_{k}" in summary}
+    rows = read_jsonl(run_dir / "metrics.jsonl")
+    for lo, hi in zip(starts[:-1], starts[1:], strict=True):
+        mine = [r for r in rows if lo < int(r["step"]) <= hi and r.get("steps_per_s")]
+        if not mine:
+            continue
+        last = mine[-1]
+        loop_s += (int(last["step"]) - lo) / float(last["steps_per_s"])
+        for k in STAGES:
+            if f"time_{k}" in last:
+                stages[k] = stages.get(k, 0.0) + float(last[f"time_{k}"])
+    return loop_s, {k: stages[k] for k in STAGES if k in stages}, len(starts)
+
+
 def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed", *,
            command: str | None = None, card: str | None = None) -> dict[str, Any]:
     """Build the record of the finished (or stopped) run in ``run_dir`` and write ``out_dir/name.json``."""
@@ -65,6 +90,7 @@ def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed"
     resolved = {**run, **{k: v for k, v in config.items() if not isinstance(v, dict)}}  # presets filled in
     last_eval = _last(run_dir / "eval.jsonl")
     steps, target = int(summary["steps"]), int(config.get("steps", run.get("steps") or 0))
+    loop_s, stages, processes = _processes(run_dir, summary)
     rec: dict[str, Any] = {
         "name": name,
         "task": run.get("task", config.get("task")),
@@ -72,9 +98,10 @@ def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed"
         "steps": steps,
         "steps_target": target,
         "complete": bool(target) and steps >= target,
-        "loop_s": round(float(summary["wall_s"]), 1),
-        "steps_per_s": round(steps / float(summary["wall_s"]), 1) if summary.get("wall_s") else None,
-        "stages_s": {k: round(float(summary[f"time_{k}"]), 1) for k in STAGES if f"time_{k}" in summary},
+        "loop_s": round(loop_s, 1),
+        "steps_per_s": round(steps / loop_s, 1) if loop_s else None,
+        "stages_s": {k: round(v, 1) for k, v in stages.items()},
+        "processes": processes,
         "options": {k: resolved[k] for k in OPTIONS if k in resolved},
         "learning": {k: summary.get(k) for k in ("episode_return", "success", "labels_used", "misalignment")
                      if summary.get(k) is not None},

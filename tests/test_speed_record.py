@@ -85,6 +85,18 @@ def test_record_and_table(tmp_path, monkeypatch):
     assert "`abcdef1`" in row
 
 
+def test_record_of_a_resumed_run_sums_its_processes(tmp_path):
+    d = _run_dir(tmp_path)
+    # the first process: stopped after step 600 (its last row at 500, 50 steps/s), resumed at 600
+    rows = [{"step": 250, "steps_per_s": 40.0, "time_env": 3.0}, {"step": 500, "steps_per_s": 50.0,
+                                                                  "time_env": 7.0, "time_eval": 1.0}]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (d / "events.jsonl").write_text(json.dumps({"step": 600, "event": "resumed"}) + "\n")
+    rec = speed_record.record(d, "resumed", tmp_path / "speed")
+    assert rec["processes"] == 2 and rec["loop_s"] == 210.0  # 200 of the summary + 500 / 50
+    assert rec["stages_s"] == {"env": 57.0, "sac": 100.0, "feedback": 20.0, "eval": 1.0}
+
+
 def test_record_of_an_unfinished_run(tmp_path):
     d = _run_dir(tmp_path, steps=400, target=1000)
     rec = speed_record.record(d, "part", tmp_path / "speed", card="test card")
