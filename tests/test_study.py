@@ -298,7 +298,7 @@ value = 0.5
 # ---------------------------------------------------------------------------------- study files
 
 
-@pytest.mark.parametrize("name", ["ci_small", "locomotion", "manipulation"])
+@pytest.mark.parametrize("name", ["ci_small", "locomotion", "manipulation", "speed_check"])
 def test_checked_in_studies_parse(name: str) -> None:
     s = st.load_study(ROOT / "studies" / f"{name}.toml")
     assert s.name == name and len(set(s.cell_names)) == len(s.cells)
@@ -309,6 +309,10 @@ def test_checked_in_studies_parse(name: str) -> None:
     if name == "locomotion":
         assert s.seeds == (0, 1, 2, 3, 4) and s.min_seeds == 3 and len(s.cells) == 10
         assert {c.fields.get("agent_term") for c in s.cells} == {None, "paper", "penalise", "relative"}
+    if name == "speed_check":  # the two cells differ only in the reward-training options
+        a, b = (c.fields for c in s.cells)
+        assert {k for k in set(a) | set(b) if a.get(k) != b.get(k)} == {
+            "reward_minibatches", "reward_dtype", "async_feedback"}
 
 
 @pytest.mark.parametrize("patch, message", [
