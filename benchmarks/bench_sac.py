@@ -135,7 +135,7 @@ def bench_seeds(cfg: sac.SACConfig, obs_dim: int, act_dim: int, seeds: list[int]
 
 def profile_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, k: int, out_dir: str,
                     calls: int = 3) -> dict:
-    """Trace ``calls`` fused ``update_many`` calls of ``k`` steps and print the kernels by device time
+    """Trace ``calls`` fused ``update_many`` calls of ``k`` steps and print the kernels by GPU kernel time
     (:mod:`benchmarks.profile`); the summary, with the updates/s measured inside the trace."""
     from benchmarks.profile import top_kernels, trace
 
@@ -155,10 +155,10 @@ def profile_setting(name: str, cfg: sac.SACConfig, obs_dim: int, act_dim: int, k
                    device_us_per_update=summary["total_us"] / updates)
     print(f"\nprofile of {name}, update_many K = {k}, {calls} calls ({wall:.1f} s with warm-up and "
           f"tracing): {summary['events']} events on {summary['process']}, "
-          f"{summary['total_us'] / updates:.1f} us of device time per update")
+          f"{summary['total_us'] / updates:.1f} us of kernel time per update")
     print_table([{"kernel": r["name"][:70], "count_per_update": r["count"] / updates,
                   "total_ms": r["total_us"] / 1e3, "mean_us": r["mean_us"], "share": r["share"]}
-                 for r in summary["kernels"]], "top kernels by device time")
+                 for r in summary["kernels"]], "top kernels by GPU kernel time")
     return summary
 
 
@@ -172,7 +172,7 @@ def main() -> None:
     p.add_argument("--no-seeds", action="store_true", help="skip the 1-vs-5-seeds table")
     p.add_argument("--profile", nargs="?", const="runs/benchmarks/profile_sac", default=None, metavar="DIR",
                    help="also trace the first setting's update_many at the largest K with jax.profiler "
-                        "into DIR and print its top kernels by device time")
+                        "into DIR and print its top kernels by GPU kernel time")
     p.add_argument("--only-profile", action="store_true", help="with --profile: skip the timing tables")
     args = p.parse_args()
     if args.full:

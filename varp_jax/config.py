@@ -104,8 +104,8 @@ class RunConfig:
     relabel of the buffer) are queued and the host goes on stepping the environments meanwhile; SAC's
     next call runs after them on the device, so it learns on the new reward as it would without this
     option, and the run's rows are the same. What waits: the metrics row due at the session's step
-    (written once the training is done; the checks of its loss too), the next session and checkpoints.
-    CPU backend only."""
+    (written once the training is done; the checks of its loss too), the following feedback session
+    and checkpoints. CPU backend only."""
     eval_every: int | None = None
     """Steps between evaluations with the deterministic policy. None: preset."""
     eval_episodes: int = 10
