@@ -52,6 +52,23 @@ def _last(path: Path) -> dict[str, Any]:
     return rows[-1] if rows else {}
 
 
+def _stopped_summary(run_dir: Path) -> dict[str, Any]:
+    """A ``summary.json`` stand-in for a run stopped before its end (a stop writes none): the last
+    metrics row of its last process, its wall time as that process's steps over its ``steps_per_s``.
+    The steps after that row (under ``log_every``) are not counted."""
+    from varp_jax.run_io import read_jsonl
+
+    rows = [r for r in read_jsonl(run_dir / "metrics.jsonl") if r.get("steps_per_s")]
+    if not rows:
+        raise SystemExit(f"error: {run_dir} has neither summary.json nor metrics rows: nothing to record")
+    last = rows[-1]
+    starts = [0] + [int(e["step"]) for e in read_jsonl(run_dir / "events.jsonl")
+                    if e.get("event") == "resumed"]
+    start = max(x for x in starts if x < int(last["step"]))
+    return {**last, "steps": int(last["step"]), "stopped": True,
+            "wall_s": (int(last["step"]) - start) / float(last["steps_per_s"])}
+
+
 def _processes(run_dir: Path, summary: dict[str, Any]) -> tuple[float, dict[str, float], int]:
     """Loop seconds and stage seconds summed over the processes of a run that was stopped and resumed
     (``events.jsonl``'s ``resumed`` steps). The last process's are ``summary.json``'s; an earlier one's
@@ -61,6 +78,8 @@ def _processes(run_dir: Path, summary: dict[str, Any]) -> tuple[float, dict[str,
 
     starts = [0] + sorted(int(e["step"]) for e in read_jsonl(run_dir / "events.jsonl")
                           if e.get("event") == "resumed")
+    if summary.get("stopped"):  # the last process is the stand-in's: count the processes before it
+        starts = [x for x in starts if x < int(summary["step"])]
     loop_s = float(summary["wall_s"])
     stages = {k: float(summary[f"time_{k}"]) for k in STAGES if f"time_{k}" in summary}
     rows = read_jsonl(run_dir / "metrics.jsonl")
@@ -81,10 +100,10 @@ def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed"
     """Build the record of the finished (or stopped) run in ``run_dir`` and write ``out_dir/name.json``."""
     run_dir = Path(run_dir)
     summary_path = run_dir / "summary.json"
-    if not summary_path.exists():
-        raise SystemExit(f"error: {summary_path} does not exist: the run has not ended (a run writes it when "
-                         "it finishes or is stopped)")
-    summary = json.loads(summary_path.read_text())
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+    else:  # stopped before its end: its last metrics row stands for the process that wrote it
+        summary = _stopped_summary(run_dir)
     config = json.loads((run_dir / "config.json").read_text())
     run = config.get("run", config)
     resolved = {**run, **{k: v for k, v in config.items() if not isinstance(v, dict)}}  # presets filled in
@@ -97,7 +116,7 @@ def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed"
         "method": run.get("method"),
         "steps": steps,
         "steps_target": target,
-        "complete": bool(target) and steps >= target,
+        "complete": bool(target) and steps >= target and not summary.get("stopped"),
         "loop_s": round(loop_s, 1),
         "steps_per_s": round(steps / loop_s, 1) if loop_s else None,
         "stages_s": {k: round(v, 1) for k, v in stages.items()},

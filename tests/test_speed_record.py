@@ -102,6 +102,11 @@ def test_record_of_an_unfinished_run(tmp_path):
     rec = speed_record.record(d, "part", tmp_path / "speed", card="test card")
     assert rec["complete"] is False and rec["hardware"]["card"] == "test card"
     assert "400 of 1,000" in speed_record.table(tmp_path / "speed")
+    # stopped (no summary.json): its last metrics row stands in, to the step of that row
     (d / "summary.json").unlink()
-    with pytest.raises(SystemExit, match="has not ended"):
+    (d / "metrics.jsonl").write_text(json.dumps({"step": 300, "steps_per_s": 30.0, "time_env": 4.0}) + "\n")
+    rec = speed_record.record(d, "stopped", tmp_path / "speed")
+    assert (rec["steps"], rec["complete"], rec["loop_s"], rec["stages_s"]) == (300, False, 10.0, {"env": 4.0})
+    (d / "metrics.jsonl").unlink()
+    with pytest.raises(SystemExit, match="neither summary.json nor metrics rows"):
         speed_record.record(d, "none", tmp_path / "speed")
