@@ -189,7 +189,8 @@ def main() -> None:
             continue
         rows += bench_setting(name, cfg, o, a, ks, repeats, tuple(args.unroll))
         print_table(rows, "SAC updates/s (best of repeats, after warm-up)")
-    name, (cfg, o, a) = next((n, v) for n, v in settings.items() if not args.settings or n in args.settings)
+    name, (cfg, o, a) = next(((n, v) for n, v in settings.items() if not args.settings or n in args.settings),
+                             next(iter(settings.items())))  # the first chosen setting, else the first
     seeds = [] if args.no_seeds or args.only_profile else bench_seeds(
         cfg, o, a, [1, 5], k=100 if args.full else 10, capacity=1_000_000 if args.full else 10_000)
     if seeds:

@@ -52,47 +52,41 @@ def _last(path: Path) -> dict[str, Any]:
     return rows[-1] if rows else {}
 
 
-def _stopped_summary(run_dir: Path) -> dict[str, Any]:
-    """A ``summary.json`` stand-in for a run stopped before its end (a stop writes none): the last
-    metrics row of its last process, its wall time as that process's steps over its ``steps_per_s``.
-    The steps after that row (under ``log_every``) are not counted."""
-    from varp_jax.run_io import read_jsonl
-
-    rows = [r for r in read_jsonl(run_dir / "metrics.jsonl") if r.get("steps_per_s")]
-    if not rows:
-        raise SystemExit(f"error: {run_dir} has neither summary.json nor metrics rows: nothing to record")
-    last = rows[-1]
-    starts = [0] + [int(e["step"]) for e in read_jsonl(run_dir / "events.jsonl")
-                    if e.get("event") == "resumed"]
-    start = max(x for x in starts if x < int(last["step"]))
-    return {**last, "steps": int(last["step"]), "stopped": True,
-            "wall_s": (int(last["step"]) - start) / float(last["steps_per_s"])}
+def _stages(row: dict[str, Any]) -> dict[str, float]:
+    return {k: float(row[f"time_{k}"]) for k in STAGES if f"time_{k}" in row}
 
 
-def _processes(run_dir: Path, summary: dict[str, Any]) -> tuple[float, dict[str, float], int]:
-    """Loop seconds and stage seconds summed over the processes of a run that was stopped and resumed
-    (``events.jsonl``'s ``resumed`` steps). The last process's are ``summary.json``'s; an earlier one's
-    come from its last metrics row (its timers, and its wall time as its steps over its ``steps_per_s``),
-    so the steps between that row and the stop (under ``log_every``) are not counted."""
+def _processes(run_dir: Path, summary: dict[str, Any] | None
+               ) -> tuple[dict[str, Any], float, dict[str, float], int]:
+    """The run's end figures, and its loop and stage seconds summed over its processes (a run stopped
+    and resumed: ``events.jsonl``'s ``resumed`` steps). A process that finished the run is
+    ``summary``; any other is its last metrics row: its timers, and its wall time as its steps over
+    its ``steps_per_s``, so the steps between that row and the stop (under ``log_every``) are not
+    counted. Without ``summary`` (a stop writes none) the last metrics row stands for the run's end,
+    marked ``stopped``. Returns ``(end, loop_s, stages, processes)``."""
     from varp_jax.run_io import read_jsonl
 
     starts = [0] + sorted(int(e["step"]) for e in read_jsonl(run_dir / "events.jsonl")
                           if e.get("event") == "resumed")
-    if summary.get("stopped"):  # the last process is the stand-in's: count the processes before it
-        starts = [x for x in starts if x < int(summary["step"])]
-    loop_s = float(summary["wall_s"])
-    stages = {k: float(summary[f"time_{k}"]) for k in STAGES if f"time_{k}" in summary}
-    rows = read_jsonl(run_dir / "metrics.jsonl")
-    for lo, hi in zip(starts[:-1], starts[1:], strict=True):
-        mine = [r for r in rows if lo < int(r["step"]) <= hi and r.get("steps_per_s")]
-        if not mine:
-            continue
-        last = mine[-1]
-        loop_s += (int(last["step"]) - lo) / float(last["steps_per_s"])
-        for k in STAGES:
-            if f"time_{k}" in last:
-                stages[k] = stages.get(k, 0.0) + float(last[f"time_{k}"])
-    return loop_s, {k: stages[k] for k in STAGES if k in stages}, len(starts)
+    rows = [r for r in read_jsonl(run_dir / "metrics.jsonl") if r.get("steps_per_s")]
+    if summary is None:
+        if not rows:
+            raise SystemExit(f"error: {run_dir} has neither summary.json nor metrics rows: nothing to record")
+        end = {**rows[-1], "steps": int(rows[-1]["step"]), "stopped": True}
+        starts = [x for x in starts if x < end["steps"]]
+        bounds = list(zip(starts, [*starts[1:], end["steps"]], strict=True))
+        loop_s, stages = 0.0, {}
+    else:
+        end = summary
+        bounds = list(zip(starts[:-1], starts[1:], strict=True))
+        loop_s, stages = float(summary["wall_s"]), _stages(summary)
+    for lo, hi in bounds:
+        mine = [r for r in rows if lo < int(r["step"]) <= hi]
+        if mine:
+            loop_s += (int(mine[-1]["step"]) - lo) / float(mine[-1]["steps_per_s"])
+            for k, v in _stages(mine[-1]).items():
+                stages[k] = stages.get(k, 0.0) + v
+    return end, loop_s, {k: stages[k] for k in STAGES if k in stages}, len(starts)
 
 
 def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed", *,
@@ -100,16 +94,13 @@ def record(run_dir: str | Path, name: str, out_dir: str | Path = "results/speed"
     """Build the record of the finished (or stopped) run in ``run_dir`` and write ``out_dir/name.json``."""
     run_dir = Path(run_dir)
     summary_path = run_dir / "summary.json"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-    else:  # stopped before its end: its last metrics row stands for the process that wrote it
-        summary = _stopped_summary(run_dir)
+    summary, loop_s, stages, processes = _processes(
+        run_dir, json.loads(summary_path.read_text()) if summary_path.exists() else None)
     config = json.loads((run_dir / "config.json").read_text())
     run = config.get("run", config)
     resolved = {**run, **{k: v for k, v in config.items() if not isinstance(v, dict)}}  # presets filled in
     last_eval = _last(run_dir / "eval.jsonl")
     steps, target = int(summary["steps"]), int(config.get("steps", run.get("steps") or 0))
-    loop_s, stages, processes = _processes(run_dir, summary)
     rec: dict[str, Any] = {
         "name": name,
         "task": run.get("task", config.get("task")),
