@@ -65,12 +65,30 @@ SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(3
                              checkpoint_every=1000)
 
 
-def preset(family: str, method: str, small: bool = False) -> dict[str, Any]:
-    """The merged preset of a task family (``metaworld``/``dmc``/``gym``/``custom``) and a method."""
+# A size a 2-core CPU trains at a useful rate (--scale cpu; ours, chosen by measurement: docs/pipeline.md
+# "Sizes"): SAC and the reward ensemble at 2x128, batch 128, half a SAC update per environment step, two
+# environments, and a 100k-step horizon with BPref-walker's feedback schedule scaled to it (its 500k
+# steps / 5: a session every 4,000 steps after 1,000 seed + 2,000 unsupervised steps; 10 sessions of 50
+# labels, as B-Pref's 10 sessions of 100; up to 50 reward epochs per session).
+CPU: dict[str, Any] = dict(sac_hidden=(128, 128), sac_batch=128, reward_hidden=(128, 128),
+                           reward_batch_size=128, utd=0.5, steps=100_000, seed_steps=1000, unsup_steps=2000,
+                           num_interact=4000, reward_batch=50, max_feedback=500, reward_epochs=50, num_envs=2,
+                           eval_every=10_000, checkpoint_every=20_000, log_every=2000)
+SCALES: dict[str, dict[str, Any]] = {"preset": {}, "cpu": CPU}
+
+
+def preset(family: str, method: str, small: bool = False, scale: str = "preset") -> dict[str, Any]:
+    """The merged preset of a task family (``metaworld``/``dmc``/``gym``/``custom``) and a method, at
+    ``scale`` (``preset``: the family's; ``cpu``: :data:`CPU`) or the ``small`` smoke size."""
     if method not in METHOD:
         raise ValueError(f"unknown method {method!r}; known: {', '.join(METHOD)}")
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; known: {', '.join(SCALES)}")
+    if small and scale != "preset":
+        raise ValueError(f"--small and --scale {scale} are two sizes: pick one")
     out = dict(FAMILY.get(family, FAMILY["metaworld"]))
     out.update(METHOD[method])
+    out.update(SCALES[scale])
     if small:
         out.update(SMALL)
     return out

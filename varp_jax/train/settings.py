@@ -72,7 +72,7 @@ def resolve(cfg: RunConfig) -> Resolved:
     """Fill the presets in and check the combination; raises ``ValueError`` with what to change."""
     task = canonical_name(cfg.task)
     fam = family(task)
-    p = preset(fam, cfg.method, cfg.small)
+    p = preset(fam, cfg.method, cfg.small, cfg.scale)
     pick = lambda v, k: p[k] if v is None else v
     labeller = cfg.labeller
     vlm_methods = ("varp", "rlvlmf", "vlm-score")
@@ -90,6 +90,9 @@ def resolve(cfg: RunConfig) -> Resolved:
     sac_cfg = _sac_config(task, fam)
     r_cfg = rm.RewardConfig(lam=pick(cfg.lam, "lam"), agent_term=cfg.agent_term,
                             session_minibatches=cfg.reward_minibatches)
+    if cfg.scale == "cpu":
+        sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
+        r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"])
     if cfg.small:
         sac_cfg = dataclasses.replace(sac_cfg, hidden=p["sac_hidden"], batch_size=p["sac_batch"])
         r_cfg = dataclasses.replace(r_cfg, hidden=p["reward_hidden"], batch_size=p["reward_batch_size"],
@@ -105,7 +108,7 @@ def resolve(cfg: RunConfig) -> Resolved:
                         max_feedback=pick(cfg.max_feedback, "max_feedback"),
                         segment_kind=seg or "window",
                         selection="uniform" if cfg.selection == "auto" else cfg.selection)
-    backend = dict(utd=1.0, num_envs=p["num_envs"])
+    backend = dict(utd=p.get("utd", 1.0), num_envs=p["num_envs"])
     if cfg.backend == "mjx":
         if task not in MJX_TASKS:
             raise ValueError(f"--backend mjx has {', '.join(MJX_TASKS)}; {task!r} runs on the CPU "
