@@ -121,9 +121,9 @@ class RunConfig:
     """Tiny networks and batches (for smoke tests on a CPU), same loop."""
     scale: Literal["preset", "cpu"] = "preset"
     """Networks, batches and schedule. preset: the task family's (B-Pref's sizes). cpu: a size a 2-core
-    CPU trains at a useful rate (SAC and reward nets 2x128, batch 128; a 100k-step horizon with B-Pref's
-    walker feedback schedule scaled to it: varp_jax/presets.py CPU, docs/pipeline.md "Sizes"). Fields
-    given on the command line still win. Not with --small."""
+    CPU trains at a useful rate (SAC and reward nets 2x128, batch 128, utd 0.5, 2 envs; a 100k-step
+    horizon with B-Pref's walker feedback schedule scaled to it: varp_jax/presets.py CPU, docs/studies.md
+    "The CPU study"). Fields given on the command line still win. Not with --small."""
     compile_cache: str = "runs/jax_cache"
     """Directory of JAX's persistent compilation cache: later runs and --resume reuse compiled
     programs instead of compiling them again. "" turns it off; JAX_COMPILATION_CACHE_DIR, when set,

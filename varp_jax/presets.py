@@ -65,8 +65,8 @@ SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(3
                              checkpoint_every=1000)
 
 
-# A size a 2-core CPU trains at a useful rate (--scale cpu; ours, chosen by measurement: docs/pipeline.md
-# "Sizes"): SAC and the reward ensemble at 2x128, batch 128, half a SAC update per environment step, two
+# A size a 2-core CPU trains at a useful rate (--scale cpu; ours, chosen by measurement: docs/studies.md
+# "The CPU study"): SAC and the reward ensemble at 2x128, batch 128, half a SAC update per environment step, two
 # environments, and a 100k-step horizon with BPref-walker's feedback schedule scaled to it (its 500k
 # steps / 5: a session every 4,000 steps after 1,000 seed + 2,000 unsupervised steps; 10 sessions of 50
 # labels, as B-Pref's 10 sessions of 100; up to 50 reward epochs per session).
