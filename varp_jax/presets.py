@@ -66,10 +66,10 @@ SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(3
 
 
 # A size a 2-core CPU trains at a useful rate (--scale cpu; ours, chosen by measurement: docs/studies.md
-# "The CPU study"): SAC and the reward ensemble at 2x128, batch 128, half a SAC update per environment step, two
-# environments, and a 100k-step horizon with BPref-walker's feedback schedule scaled to it (its 500k
-# steps / 5: a session every 4,000 steps after 1,000 seed + 2,000 unsupervised steps; 10 sessions of 50
-# labels, as B-Pref's 10 sessions of 100; up to 50 reward epochs per session).
+# "The CPU study"): SAC and the reward ensemble at 2x128, batch 128, half a SAC update per environment
+# step, two environments, and a 100k-step horizon with BPref-walker's feedback schedule scaled to it (its
+# 500k steps / 5: a session every 4,000 steps after 1,000 seed + 2,000 unsupervised steps; 10 sessions of
+# 50 labels, as B-Pref's 10 sessions of 100; up to 50 reward epochs per session).
 CPU: dict[str, Any] = dict(sac_hidden=(128, 128), sac_batch=128, reward_hidden=(128, 128),
                            reward_batch_size=128, utd=0.5, steps=100_000, seed_steps=1000, unsup_steps=2000,
                            num_interact=4000, reward_batch=50, max_feedback=500, reward_epochs=50, num_envs=2,
