@@ -14,7 +14,6 @@ import dataclasses
 import json
 import os
 import sys
-from pathlib import Path
 
 import tyro
 
@@ -22,37 +21,14 @@ from varp_jax.config import RunConfig
 
 
 def check(cfg: RunConfig):
-    """Resolve presets and refuse bad input early. Returns the resolved config."""
-    from varp_jax.envs import UnknownTaskError
-    from varp_jax.train import resolve
+    """Resolve presets and refuse bad input early (:func:`varp_jax.launch.check`, the library's own
+    checks, as ``error: ...`` and exit code 1). Returns the resolved config."""
+    from varp_jax.launch import check as check_run
 
     try:
-        r = resolve(cfg)
-    except (UnknownTaskError, ValueError) as e:
+        return check_run(cfg)
+    except ValueError as e:  # an unknown task, bad settings, or a run directory already in use
         raise SystemExit(f"error: {e}") from None
-    if r.labeller == "vlm" and not os.environ.get(cfg.api_key_env):
-        raise SystemExit(f"error: --labeller vlm needs an API key in the environment variable "
-                         f"{cfg.api_key_env} (set it, or name another with --api-key-env); "
-                         f"or run offline with --labeller scripted (ground-truth preferences).")
-    if r.labeller == "vlm":
-        from varp_jax.labelling.prompts import UnknownTaskError as NoGoalText
-        from varp_jax.labelling.prompts import load_goal
-
-        try:
-            load_goal(r.task, cfg.goal, cfg.goal_file)
-        except (NoGoalText, OSError, ValueError) as e:
-            raise SystemExit(f"error: {e}; give the task's goal text with --goal TEXT or --goal-file PATH"
-                             ) from None
-    out = Path(r.out)
-    if (out / "config.json").exists() and not cfg.resume:
-        raise SystemExit(f"error: {out} already holds a run; pass --resume to continue it or choose "
-                         f"another --out")
-    if cfg.resume and (out / "config.json").exists():
-        old = json.loads((out / "config.json").read_text())
-        if old.get("task") != r.task or old.get("run", {}).get("method") != cfg.method:
-            was = f"{old.get('task')}/{old.get('run', {}).get('method')}"
-            raise SystemExit(f"error: {out} holds a run of {was}, not {r.task}/{cfg.method}")
-    return r
 
 
 def split_seeds(cfg: RunConfig) -> list[RunConfig]:
@@ -78,7 +54,9 @@ def jax_device() -> str:
 
 def write_summary(q, summary: dict) -> None:
     """summary.json in the run directory, and its headline figures on stdout."""
-    (Path(q.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    from varp_jax.launch import write_summary as write_summary_file
+
+    write_summary_file(q, summary)
     print(json.dumps({k: summary[k] for k in summary if k in (
         "steps", "wall_s", "episode_return", "success", "labels_used", "misalignment")}, default=str))
 
@@ -114,11 +92,10 @@ def main(cfg: RunConfig) -> dict | list[dict]:
 
 def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
     r = rs[0]
+    from varp_jax.launch import make_trainer, write_config
+
     for q in rs:
-        out = Path(q.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(q.to_json(), indent=2))
-    from varp_jax.launch import make_trainer
+        write_config(q)
     from varp_jax.train import MultiSeedTrainer
 
     if r.backend == "mjx":

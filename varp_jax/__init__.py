@@ -16,6 +16,7 @@ first use of an environment name picks a headless GL backend). Everything not li
   :class:`VLMConfig`.
 * Training: :class:`RunConfig`, :func:`run_training` (``varp_jax.launch.train``; the submodule
   ``varp_jax.train`` has ``resolve`` and ``Trainer``).
+* Trained agents: :func:`load_policy` (a run's checkpoint as a :class:`Policy`, ``obs -> action``).
 
 Extension points (no edits to the package needed; ``docs/library.md`` has examples): your
 own task with :func:`register` (an :class:`Env` subclass); your own labeller object and reward
@@ -67,6 +68,8 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "VLMConfig": ("varp_jax.labelling.vlm_client", "VLMConfig"),
     "RunConfig": ("varp_jax.config", "RunConfig"),
     "run_training": ("varp_jax.launch", "train"),
+    "load_policy": ("varp_jax.policy", "load_policy"),
+    "Policy": ("varp_jax.policy", "Policy"),
 }
 
 __all__ = sorted(_EXPORTS)

@@ -115,10 +115,12 @@ class RunConfig:
     machine's CPU cores less one (the one that runs the policy between pool steps), at least 4."""
     checkpoint_every: int | None = None
     """Steps between checkpoints. None: preset."""
-    log_every: int = 5000
-    """Steps between metrics.jsonl rows."""
+    log_every: int | None = None
+    """Steps between metrics.jsonl rows. None: 5000 (--small: 500)."""
     small: bool = False
-    """Tiny networks and batches (for smoke tests on a CPU), same loop."""
+    """A smoke-test size for a CPU, same loop: tiny networks and batches, a short schedule (10k steps
+    unless --steps is given; labels from step 400, every 500 steps), a metrics row every 500 steps and
+    an evaluation every 1000, so its plots show curves (docs/pipeline.md, "The command line")."""
     scale: Literal["preset", "cpu"] = "preset"
     """Networks, batches and schedule. preset: the task family's (B-Pref's sizes). cpu: a size a 2-core
     CPU trains at a useful rate (SAC and reward nets 2x128, batch 128, utd 0.5, 2 envs; a 100k-step

@@ -58,11 +58,12 @@ METHOD: dict[str, dict[str, Any]] = {
     "sac": dict(lam=0.0, segment=None, images=None, labeller_kind=None, unsup=False),
 }
 
-# Tiny sizes for smoke runs on a CPU (--small): same loop, small networks and schedule.
+# Tiny sizes for smoke runs on a CPU (--small): same loop, small networks and schedule, a horizon of
+# minutes (10k steps: 10 evaluations, 20 metrics rows) instead of the family's 500k or 1M.
 SMALL: dict[str, Any] = dict(sac_hidden=(32, 32), sac_batch=64, reward_hidden=(32, 32), reward_batch_size=16,
                              seed_steps=200, unsup_steps=200, num_interact=500, reward_batch=8,
                              max_feedback=64, reward_epochs=3, num_envs=2, eval_every=1000,
-                             checkpoint_every=1000)
+                             checkpoint_every=1000, steps=10_000, log_every=500)
 
 
 # A size a 2-core CPU trains at a useful rate (--scale cpu; ours, chosen by measurement: docs/studies.md

@@ -103,8 +103,14 @@ def canonical_name(name: str) -> str:
 
     if name in dmc_names():
         return name
+    import difflib
+
+    names = [*ALIASES, *mw, *(m.removesuffix("-v3") for m in mw), *dmc_names(), *_CUSTOM]
+    close = difflib.get_close_matches(name, list(dict.fromkeys(names)), n=3, cutoff=0.6)
+    close = [c for c in close if c.removesuffix("-v3") == c or c.removesuffix("-v3") not in close]
+    hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else "."
     raise UnknownTaskError(
-        f"unknown task {name!r}. Known: {', '.join(PAPER_TASKS)} (the paper's tasks); any MetaWorld v3 "
+        f"unknown task {name!r}{hint} Known: {', '.join(PAPER_TASKS)} (the paper's tasks); any MetaWorld v3 "
         f"task ({', '.join(mw[:5])}, ... {len(mw)} in all); any dm_control suite domain-task "
         f"({', '.join(dmc_names()[:5])}, ...); any gymnasium MuJoCo env as gym:<id> (gym:Hopper-v5, "
         f"gym:Pusher-v5, ...)" + (f"; registered: {', '.join(sorted(_CUSTOM))}"

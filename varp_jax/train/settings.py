@@ -19,6 +19,7 @@ from varp_jax.envs import canonical_name, family
 from varp_jax.preferences import FeedbackConfig
 from varp_jax.presets import MJX, MJX_TASKS, preset
 
+LOG_EVERY = 5000  # steps between metrics rows unless --log-every or the --small preset says otherwise
 SCRIPTED = ("scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic")
 
 
@@ -135,6 +136,10 @@ def resolve(cfg: RunConfig) -> Resolved:
     if cfg.async_feedback and cfg.backend == "mjx":
         raise ValueError("--async-feedback overlaps the host's environment steps with the reward training: "
                          "it applies to the CPU backend (the MJX loop steps its environments on the device)")
+    if cfg.log_every is None:  # written into the run's config (r.run.log_every is what the loop reads)
+        cfg = dataclasses.replace(cfg, log_every=p.get("log_every", LOG_EVERY))
+    if cfg.log_every < 1:
+        raise ValueError(f"--log-every must be >= 1, got {cfg.log_every}")
     tag = "-mjx" if cfg.backend == "mjx" else ""
     out = cfg.out or f"runs/{task.replace(':', '_').replace('/', '_')}-{cfg.method}{tag}-s{cfg.seed}"
     return Resolved(run=cfg, task=task, family=fam, out=out, labeller=labeller, lam=r_cfg.lam,
