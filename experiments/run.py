@@ -32,17 +32,13 @@ def check(cfg: RunConfig):
 
 
 def split_seeds(cfg: RunConfig) -> list[RunConfig]:
-    """``--seeds 0,1,2`` -> one config per seed (run dirs ``<out>/s<seed>`` or the default names)."""
-    if not cfg.seeds:
-        return [cfg]
+    """One config per run (:func:`varp_jax.train.group.expand`)."""
+    from varp_jax.train.group import GroupError, expand
+
     try:
-        seeds = [int(x) for x in cfg.seeds.split(",") if x.strip()]
-    except ValueError:
-        raise SystemExit(f"error: --seeds takes comma-separated integers, got {cfg.seeds!r}") from None
-    if len(set(seeds)) != len(seeds) or not seeds:
-        raise SystemExit(f"error: --seeds must list distinct seeds, got {cfg.seeds!r}")
-    return [dataclasses.replace(cfg, seed=s, seeds=None, out=f"{cfg.out}/s{s}" if cfg.out else None)
-            for s in seeds]
+        return expand(cfg)
+    except GroupError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def jax_device() -> str:

@@ -51,7 +51,7 @@ STUDY_KEYS = {"name", "description", "seeds", "min_seeds", "final_evals", "defau
 #: Keys of a cell besides RunConfig fields.
 CELL_KEYS = {"name", "label"}
 #: RunConfig fields the runner sets itself.
-RUNNER_FIELDS = {"seed", "seeds", "out", "resume"}
+RUNNER_FIELDS = {"seed", "seeds", "out", "resume", "lams", "agent_terms", "run_names"}
 #: Keys of the ``[ray]`` table.
 RAY_KEYS = {"gpus_per_trial", "cpus_per_trial", "env", "max_retries"}
 #: Small files of a run directory copied into results/ (checkpoints never are).
@@ -393,12 +393,15 @@ def seed_states(paths: Paths, cell: Cell, seeds: Sequence[int]) -> list[SeedStat
 
 @dataclass
 class Launch:
-    """One ``experiments.run`` process of a cell: seeds that resume from the same step."""
+    """One ``experiments.run`` process: seeds (of one cell, or of a group of cells) that resume from
+    the same step."""
 
     seeds: tuple[int, ...]
     resume: bool
     step: int
     argv: list[str]
+    cells: tuple[Cell, ...] = ()
+    """The cells it trains (several: a run group, each cell's seeds in ``<runs>/<cell>/s<k>``)."""
 
 
 def launches(paths: Paths, cell: Cell, states: Sequence[SeedState], *, small: bool = False) -> list[Launch]:
@@ -419,6 +422,86 @@ def launches(paths: Paths, cell: Cell, states: Sequence[SeedState], *, small: bo
         cfg = cell_config(cell, seeds=seeds, out=str(paths.cell_run(cell.name)), small=small, resume=resume)
         argv = [sys.executable, "-m", "experiments.run", *cli_args(cfg, cell.fields)]
         out.append(Launch(seeds, resume, step, argv))
+    return out
+
+
+def group_cells(cells: Sequence[Cell]) -> list[list[Cell]]:
+    """The cells that can train in one process (a run group: the same fields but for ``lam`` and
+    ``agent_term``; :func:`varp_jax.train.group.differences`), in the study's order: each group sits
+    where its first cell does."""
+    from varp_jax.train.group import differences
+
+    groups: list[list[Cell]] = []
+    for c in cells:
+        for g in groups:
+            if not differences(g[0].fields, c.fields):
+                g.append(c)
+                break
+        else:
+            groups.append([c])
+    return groups
+
+
+def why_apart(groups: Sequence[Sequence[Cell]]) -> list[str]:
+    """For ``--dry-run``: why each group of a task could not join the task's groups before it."""
+    from varp_jax.train.group import differences
+
+    lines = []
+    for i, g in enumerate(groups):
+        for h in groups[:i]:
+            if h[0].task == g[0].task:
+                diff = ", ".join(differences(h[0].fields, g[0].fields))
+                lines.append(f"{g[0].name} not with {h[0].name}: {diff}")
+    return lines
+
+
+def group_config(cells: Sequence[Cell], *, seeds: Sequence[int], out: str, small: bool = False,
+                 resume: bool = False) -> RunConfig:
+    """One ``experiments.run`` config that trains ``cells`` x ``seeds`` as one run group: the cells'
+    common fields, their ``lam`` (``none``: the method's preset) and ``agent_term`` as ``--lams`` /
+    ``--agent-terms``, their names as ``--run-names`` (so run directories are ``out/<cell>/s<k>``)."""
+    kw = {k: v for k, v in cells[0].fields.items() if k not in ("lam", "agent_term")}
+    kw["progress"] = False
+    if small:
+        kw["small"] = True
+    lams = ",".join("none" if c.fields.get("lam") is None else repr(float(c.fields["lam"])) for c in cells)
+    forms = ",".join(str(c.fields.get("agent_term", RunConfig.agent_term)) for c in cells)
+    return RunConfig(**kw, seeds=",".join(map(str, seeds)), out=out, resume=resume, lams=lams,
+                     agent_terms=forms, run_names=",".join(c.name for c in cells))
+
+
+def group_launches(paths: Paths, cells: Sequence[Cell], states: dict[str, Sequence[SeedState]], *,
+                   small: bool = False) -> list[Launch]:
+    """The processes that train the missing seeds of a group of cells (:func:`group_cells`). The
+    runs of one process must resume at one step, and a process trains every seed of its cells (a
+    product), so the seeds are split by checkpoint step (furthest first) and, within a step, the cells
+    that miss the same seeds share a process. A group of one cell is :func:`launches`."""
+    if len(cells) == 1:
+        alone = launches(paths, cells[0], states[cells[0].name], small=small)
+        return [dataclasses.replace(la, cells=(cells[0],)) for la in alone]
+    by_step: dict[int, dict[str, list[SeedState]]] = {}
+    for c in cells:
+        for st in states[c.name]:
+            if st.state in ("new", "resume"):
+                by_step.setdefault(st.step, {}).setdefault(c.name, []).append(st)
+    out = []
+    for step in sorted(by_step, reverse=True):
+        by_seeds: dict[tuple[int, ...], list[Cell]] = {}
+        for c in cells:
+            sts = by_step[step].get(c.name)
+            if sts:
+                by_seeds.setdefault(tuple(st.seed for st in sts), []).append(c)
+        for seeds, cs in by_seeds.items():
+            resume = any(st.state == "resume" for c in cs for st in by_step[step][c.name])
+            if len(cs) == 1:
+                cfg = cell_config(cs[0], seeds=seeds, out=str(paths.cell_run(cs[0].name)), small=small,
+                                  resume=resume)
+                keep: set[str] = set(cs[0].fields)
+            else:
+                cfg = group_config(cs, seeds=seeds, out=str(paths.runs), small=small, resume=resume)
+                keep = (set(cs[0].fields) - {"lam", "agent_term"}) | {"lams", "agent_terms", "run_names"}
+            argv = [sys.executable, "-m", "experiments.run", *cli_args(cfg, keep)]
+            out.append(Launch(seeds, resume, step, argv, cells=tuple(cs)))
     return out
 
 
@@ -531,6 +614,12 @@ class CellJob:
     t0: float = 0.0
     cell_t0: float = 0.0
     failed: int | None = None
+    cells: tuple[Cell, ...] = ()
+    """Every cell of the job (a run group: several); ``()``: ``cell`` alone."""
+
+    @property
+    def name(self) -> str:
+        return "+".join(c.name for c in self.cells) if len(self.cells) > 1 else self.cell.name
 
 
 class Runner:
@@ -572,16 +661,19 @@ class Runner:
             job.proc = subprocess.Popen(job.launch.argv, stdout=f, stderr=subprocess.STDOUT, env=self.env,
                                         start_new_session=True)
         how = f"resume from step {job.launch.step:,}" if job.launch.resume else "new"
-        self.log(f"[start] {job.cell.name}: seeds {','.join(map(str, job.launch.seeds))} ({how}); "
-                 f"log {job.log}")
+        who = "+".join(c.name for c in job.launch.cells) if job.launch.cells else job.cell.name
+        self.log(f"[start] {who}: seeds {','.join(map(str, job.launch.seeds))} ({how}); log {job.log}")
 
     def _finish(self, job: CellJob, rc: int) -> None:
         assert job.launch is not None
         prov = provenance(job.launch.argv, rc, job.t0)
-        lines = harvest(self.paths, job.cell, job.launch.seeds, prov)
+        cells = job.launch.cells or (job.cell,)
+        lines = [f"{c.name} " + line if len(cells) > 1 else line
+                 for c in cells for line in harvest(self.paths, c, job.launch.seeds, prov)]
         el = time.time() - job.t0
         word = "done" if rc == 0 else "stopped" if rc == 130 else f"FAILED (exit {rc})"
-        self.log(f"[{word}] {job.cell.name}: seeds {','.join(map(str, job.launch.seeds))} in {el:.0f} s; "
+        who = "+".join(c.name for c in cells)
+        self.log(f"[{word}] {who}: seeds {','.join(map(str, job.launch.seeds))} in {el:.0f} s; "
                  + "; ".join(lines))
         if rc != 0:
             job.failed = rc
@@ -617,9 +709,9 @@ class Runner:
                         continue
                     self.running.remove(job)
                     if job.failed is not None:
-                        failed[job.cell.name] = job.failed
+                        failed.update({c.name: job.failed for c in job.cells or (job.cell,)})
                     else:
-                        self.log(f"[cell] {job.cell.name} complete in {time.time() - job.cell_t0:.0f} s")
+                        self.log(f"[cell] {job.name} complete in {time.time() - job.cell_t0:.0f} s")
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
@@ -671,9 +763,12 @@ def plan_study(study: Study, paths: Paths, cells: Sequence[Cell], seeds: Sequenc
 def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | None = None, jobs: int = 1,
               small: bool = False, dry_run: bool = False, ray: bool = False, address: str | None = None,
               results: str | Path = "results", runs: str | Path = "runs/study",
-              log: Callable[[str], None] = print) -> int:
+              log: Callable[[str], None] = print, groups: bool = True) -> int:
     """``study run``: train the missing cells and harvest them. Returns the exit code (0: every
-    requested seed of every requested cell is complete; 130 after a signal; 1 otherwise)."""
+    requested seed of every requested cell is complete; 130 after a signal; 1 otherwise).
+    ``groups``: cells that differ only in ``lam`` and ``agent_term`` train in one process (a run
+    group, :func:`group_cells`); ``False``: one process per cell."""
+    groups_ = groups and not ray
     chosen = select_cells(study, cells)
     want = parse_seeds(seeds, study)
     validate_cells(study, chosen, small=small)
@@ -682,21 +777,31 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
     log(f"study {study.name}: {len(chosen)} cell(s) x seeds {','.join(map(str, want))}; results in "
         f"{paths.results}, runs in {paths.runs}")
     jobs_: list[CellJob] = []
-    for cell, states in plan:
-        ls = launches(paths, cell, states, small=small)
-        marks = ", ".join(f"s{st.seed} {st.state}" + (f"@{st.step}" if st.state == "resume" else "")
-                          for st in states)
-        log(f"  {cell.name}: {marks}")
+    states = {c.name: sts for c, sts in plan}
+    groups = group_cells(chosen) if groups_ else [[c] for c in chosen]
+    for cells_ in groups:
+        for cell in cells_:
+            marks = ", ".join(f"s{st.seed} {st.state}" + (f"@{st.step}" if st.state == "resume" else "")
+                              for st in states[cell.name])
+            log(f"  {cell.name}: {marks}")
+            harvestable = [st.seed for st in states[cell.name] if st.state == "harvest"]
+            if harvestable and not dry_run:  # finished runs whose files never reached results/
+                for line in harvest(paths, cell, harvestable, None):
+                    log(f"    harvested {line}")
+        ls = group_launches(paths, cells_, states, small=small)
         if dry_run:
+            if len(cells_) > 1:
+                names = ", ".join(c.name for c in cells_)
+                log(f"    run group of {len(cells_)} cells: {names} (one process)")
             for la in ls:
                 log("    " + shlex.join(la.argv))
-        harvestable = [st.seed for st in states if st.state == "harvest"]
-        if harvestable and not dry_run:  # finished runs whose files never reached results/
-            for line in harvest(paths, cell, harvestable, None):
-                log(f"    harvested {line}")
         if ls:
-            jobs_.append(CellJob(cell, tuple(want), ls, paths.cell_run(cell.name) / "study.log"))
+            jobs_.append(CellJob(cells_[0], tuple(want), ls, paths.cell_run(cells_[0].name) / "study.log",
+                                 cells=tuple(cells_)))
     if dry_run:
+        if groups_:
+            for line in why_apart(groups):
+                log(f"  apart: {line}")
         return 0
     if not jobs_:
         log(f"study {study.name}: every requested cell is complete; nothing to run")
@@ -746,6 +851,9 @@ class RunArgs:
     """Folder of the harvested results (results/<study>/<cell>/seed<k>)."""
     runs: str = "runs/study"
     """Folder of the run directories (runs/study/<study>/<cell>/s<k>; git-ignored)."""
+    groups: bool = True
+    """Train the cells that differ only in lam and agent_term in one process (a run group: one
+    environment pool, their SAC updates vmapped); --no-groups: one process per cell."""
 
 
 @dataclass(frozen=True)
@@ -772,7 +880,7 @@ def main(args: RunArgs | ReportArgs) -> int:
             raise StudyError("--address is for --ray")
         return run_study(load_study(args.study), cells=args.cells, seeds=args.seeds, jobs=args.jobs,
                          small=args.small, dry_run=args.dry_run, ray=args.ray, address=args.address,
-                         results=args.results, runs=args.runs)
+                         results=args.results, runs=args.runs, groups=args.groups)
     from experiments.study_report import write_report
 
     res = Path(args.results)

@@ -43,6 +43,16 @@ class RunConfig:
     """Several seeds in one process, e.g. "0,1,2,3,4": one pool with every seed's environments, the
     learners stacked on a seed axis and updated with jax.vmap; one run directory per seed. With
     --backend mjx the seeds' whole device loops run as one vmapped program (docs/mjx.md)."""
+    lams: str | None = None
+    """A run group: several values of lam, e.g. "0,0.001,0.01", one run each, zipped with
+    --agent-terms (a single value is repeated) and crossed with --seeds; every run of the group
+    trains in this one process as --seeds does (docs/seeds.md, "Run groups"). "none" takes the
+    method's preset. Run directories: <out>/<name>/s<seed> (--run-names)."""
+    agent_terms: str | None = None
+    """A run group's agent-term forms, e.g. "paper,paper,relative", zipped with --lams."""
+    run_names: str | None = None
+    """Names of a run group's variants (one per --lams/--agent-terms entry): run directories
+    <out>/<name>/s<seed>. None: lam<lam>-<form>, e.g. lam0.01-relative."""
     out: str | None = None
     """Run directory. None: runs/<task>-<method>-s<seed>."""
     resume: bool = False
