@@ -307,7 +307,7 @@ def test_checked_in_studies_parse(name: str) -> None:
         assert [c.task for c in s.cells[:5]] == ["drawer-open"] * 5 and s.cells[-1].task == "sweep-into"
         assert s.cell_names[:3] == ["drawer-open-sac", "drawer-open-pebble", "drawer-open-pebble-form"]
     if name == "locomotion":
-        assert s.seeds == (0, 1, 2, 3, 4) and s.min_seeds == 3 and len(s.cells) == 10
+        assert s.seeds == (0, 1, 2, 3, 4) and s.min_seeds == 3 and len(s.cells) == 14
         assert {c.fields.get("agent_term") for c in s.cells} == {None, "paper", "penalise", "relative"}
     if name == "speed_check":  # the two cells differ only in the reward-training options
         a, b = (c.fields for c in s.cells)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-Method = Literal["varp", "rlvlmf", "vlm-score", "pebble", "sac"]
+Method = Literal["varp", "rlvlmf", "vlm-score", "pebble", "surf", "sac"]
 LabellerName = Literal["auto", "scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic",
                        "vlm"]
 
@@ -23,7 +23,9 @@ class RunConfig:
     domain-task."""
     method: Method = "varp"
     """varp: sketched images + agent term; rlvlmf: final frames, lam=0; vlm-score: the score labeller;
-    pebble: lam=0 with fixed-length segments; sac: the true reward, no preferences."""
+    pebble: lam=0 with fixed-length segments; surf: PEBBLE's schedule with SURF's reward training
+    (pseudo-labelled unlabelled pairs, temporal cropping; docs/reward.md); sac: the true reward, no
+    preferences."""
     labeller: LabellerName = "auto"
     """Who labels pairs. auto: a VLM when the method uses one and the API key is set, else the scripted
     teacher (ground-truth preferences). scripted/oracle: ground truth; stochastic, mistake, skip, equal,
@@ -35,6 +37,21 @@ class RunConfig:
     (lifts every learned reward toward the tanh ceiling); penalise: lam * E_pi[sum_t r]; relative: a
     hinge on the policy's per-step reward against the preferred labelled segments', blind to a constant
     added to r. lam 0 gives PEBBLE with every form."""
+    threshold_u: float | None = None
+    """--method surf: keep an unlabelled pair when the member's confidence in its pseudo-label is at
+    least this (SURF threshold_u). None: preset (MetaWorld and DMC 0.99)."""
+    mu: int | None = None
+    """--method surf: unlabelled pairs per labelled pair in a reward minibatch (SURF mu). None: preset (4)."""
+    lambda_u: float | None = None
+    """--method surf: weight of the unlabelled term (SURF lambda_u). None: preset (1)."""
+    inv_label_ratio: int | None = None
+    """--method surf: unlabelled pairs drawn per query in each feedback session (SURF inv_label_ratio).
+    None: preset (MetaWorld 10, DMC 100)."""
+    crop_range: int | None = None
+    """--method surf: a crop is up to this many steps longer or shorter than the labelled segment
+    (SURF crop_range). None: preset (5)."""
+    dataaug_window: int | None = None
+    """--method surf: a crop is shifted by up to this many steps (SURF dataaug_window). None: preset (5)."""
     steps: int | None = None
     """Environment steps of the run. None: the task's preset (MetaWorld 1M, DMC 500k)."""
     seed: int = 0

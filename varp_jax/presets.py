@@ -7,6 +7,14 @@ Sources:
 * ``BPref-walker``: BPref ``scripts/walker_walk/1000/oracle/run_PEBBLE.sh`` (500k steps,
   num_unsup_steps 9000, num_interact 20000, max_feedback 1000, reward_batch 100, reward_update 50).
 * ``BPref-cfg``: BPref ``config/train_PEBBLE.yaml`` (num_seed_steps 1000, segment 50, eval 10 episodes).
+* ``SURF-mw``: alinlab/SURF ``README.md``, its SURF command for MetaWorld (hammer-v2): threshold_u 0.99,
+  mu 4, inv_label_ratio 10, reward_update 20 (its PEBBLE command beside it: reward_update 10).
+* ``SURF-walker``: alinlab/SURF ``README.md``, its SURF command for walker_walk: threshold_u 0.99, mu 4,
+  inv_label_ratio 100, reward_update 1000.
+* ``SURF-cfg``: alinlab/SURF ``config/train_PEBBLE_semi_dataaug.yaml`` (lambda_u 1, dataaug_window 5,
+  crop_range 5; its threshold_u 0.95, mu 1 and inv_label_ratio 10 are the defaults the README's
+  commands override). SURF trains the reward ``reward_update`` passes over the labelled pairs per
+  session (``ceil(reward_update * labels / 128)`` minibatches) with no early stop.
 * ``ours``: the VARP paper gives no value; chosen here and stated as such.
 """
 
@@ -55,8 +63,21 @@ METHOD: dict[str, dict[str, Any]] = {
     "rlvlmf": dict(lam=0.0, segment="episode", images="final", labeller_kind="preference", unsup=True),
     "vlm-score": dict(lam=0.0, segment="episode", images="final", labeller_kind="score", unsup=True),
     "pebble": dict(lam=0.0, segment="window", images=None, labeller_kind=None, unsup=True),
+    "surf": dict(lam=0.0, segment="window", images=None, labeller_kind=None, unsup=True),
     "sac": dict(lam=0.0, segment=None, images=None, labeller_kind=None, unsup=False),
 }
+
+# SURF (--method surf): family -> its settings and its reward epochs (SURF's reward_update). The
+# early stop at 0.97 accuracy is off (SURF-cfg: SURF's training runs all its minibatches).
+SURF: dict[str, dict[str, Any]] = {
+    "metaworld": dict(threshold_u=0.99, mu=4, inv_label_ratio=10,  # SURF-mw
+                      reward_epochs=20,  # SURF-mw reward_update
+                      lambda_u=1.0, crop_range=5, dataaug_window=5),  # SURF-cfg
+    "dmc": dict(threshold_u=0.99, mu=4, inv_label_ratio=100,  # SURF-walker
+                reward_epochs=1000,  # SURF-walker reward_update
+                lambda_u=1.0, crop_range=5, dataaug_window=5),  # SURF-cfg
+}
+SURF["gym"] = dict(SURF["dmc"])  # as FAMILY["gym"] (ours)
 
 # Tiny sizes for smoke runs on a CPU (--small): same loop, small networks and schedule, a horizon of
 # minutes (10k steps: 10 evaluations, 20 metrics rows) instead of the family's 500k or 1M.
@@ -89,6 +110,8 @@ def preset(family: str, method: str, small: bool = False, scale: str = "preset")
         raise ValueError(f"--small and --scale {scale} are two sizes: pick one")
     out = dict(FAMILY.get(family, FAMILY["metaworld"]))
     out.update(METHOD[method])
+    if method == "surf":
+        out.update(SURF.get(family, SURF["metaworld"]))
     out.update(SCALES[scale])
     if small:
         out.update(SMALL)

@@ -73,6 +73,10 @@ class RewardConfig:
     (e.g. a ``tanh`` output) when ``lam > 0``: the agent term pushes them up. Functions that only
     get parameters (``predict``, ``pref_probs``, ``varp_loss``, ...) take the same factory as
     their ``net`` argument."""
+    surf: Any = None
+    """SURF's settings (a :class:`varp_jax.surf.SurfConfig`): every reward step adds pseudo-labelled
+    unlabelled pairs and crops every segment (:func:`train` then needs ``unlabelled``). ``None``:
+    PEBBLE/VARP's training."""
 
 
 class PrefBatch(NamedTuple):
@@ -282,19 +286,29 @@ def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> Rewar
     return RewardState(params=params, opt_state=_optimizer(cfg).init(params), step=jnp.zeros((), jnp.int32))
 
 
-def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig
-          ) -> tuple[RewardState, dict]:
-    """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``."""
-    grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net, form=cfg.agent_term), has_aux=True)
+def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig,
+          unl: Any = None) -> tuple[RewardState, dict]:
+    """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``.
+    With ``cfg.surf``: SURF's objective, its unlabelled minibatch cut from ``unl`` (:mod:`varp_jax.surf`)."""
+    args = (state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)
     in_axes = (0, 0, None if pol_e is None else 0, None, None)
-    (loss, aux), grads = jax.vmap(grad_fn, in_axes=in_axes)(
-        state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)
+    if cfg.surf is None:
+        grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net, form=cfg.agent_term), has_aux=True)
+    else:
+        from varp_jax import surf
+
+        fn = partial(surf.member_loss, net=cfg.net, form=cfg.agent_term, scfg=cfg.surf)
+        grad_fn = jax.value_and_grad(lambda p, pr, po, lam, nm, u, k: fn(p, pr, po, u, k, lam, nm),
+                                     has_aux=True)
+        args, in_axes = args + surf.step_inputs(state, unl, cfg), in_axes + (0, 0)
+    (loss, aux), grads = jax.vmap(grad_fn, in_axes=in_axes)(*args)
     updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     hard = (prefs_e.label != 0.5) & (prefs_e.weight > 0)
     correct = jnp.sum(((aux["logits"] > 0) == (prefs_e.label > 0.5)) & hard, axis=-1)  # [E]
     metrics = {"loss": loss, "bt": aux["bt"], "agent": aux["agent"], "correct": correct,
-               "n_hard": jnp.sum(hard, axis=-1)}
+               "n_hard": jnp.sum(hard, axis=-1),
+               "surf": jnp.sum(aux["surf"], axis=0) if "surf" in aux else jnp.zeros(4, jnp.float32)}
     return RewardState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
 
@@ -316,7 +330,7 @@ REPORT_WINDOW = 10
 
 
 def _train_budget(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
-                  key: jax.Array, cfg: RewardConfig) -> tuple[RewardState, dict]:
+                  key: jax.Array, cfg: RewardConfig, unl: Any = None) -> tuple[RewardState, dict]:
     """``cfg.session_minibatches`` steps (fewer with ``cfg.session_stop_window``): step ``j`` gives
     member ``i`` the pairs at positions ``j * bs .. j * bs + bs - 1`` (mod ``n_valid``) of its own
     permutation of the labelled pairs, so every pair is seen once per pass and passes follow each
@@ -332,39 +346,53 @@ def _train_budget(state: RewardState, prefs: PrefTable, n_valid: jax.Array, poli
     pol_idx = None if policy is None else jax.random.randint(kq, (steps, e, m), 0, policy.obs.shape[0])
 
     def body(carry):
-        state, j, ring = carry
+        state, j, ring, su = carry
         pos = (j * bs + jnp.arange(bs)) % n_valid
         prefs_e = prefs.pairs(perm[:, pos])
         prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None])
         pol_e = None if policy is None else jax.tree.map(lambda x: x[pol_idx[j]], policy)
-        state, mt = _step(state, prefs_e, pol_e, cfg)
+        state, mt = _step(state, prefs_e, pol_e, cfg, unl)
         row = jnp.stack([jnp.sum(mt["correct"]), jnp.sum(mt["n_hard"]), jnp.sum(mt["loss"]) / e])
-        return state, j + 1, ring.at[j % win].set(row.astype(jnp.float32))
+        return state, j + 1, ring.at[j % win].set(row.astype(jnp.float32)), su + mt["surf"]
 
     def window_acc(ring):
         return jnp.sum(ring[:, 0]) / jnp.maximum(jnp.sum(ring[:, 1]), 1)
 
     def cond(carry):
-        _, j, ring = carry
+        _, j, ring, _ = carry
         go = j < steps
         if cfg.session_stop_window is not None:  # a full window first, as B-Pref checks whole epochs
             go &= (j < win) | (window_acc(ring) <= cfg.early_stop_acc)
         return go
 
-    ring = jnp.zeros((win, 3), jnp.float32)
-    state, j, ring = jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.int32), ring))
+    ring, su = jnp.zeros((win, 3), jnp.float32), jnp.zeros(4, jnp.float32)
+    state, j, ring, su = jax.lax.while_loop(cond, body, (state, jnp.zeros((), jnp.int32), ring, su))
     filled = jnp.minimum(j, win)
     loss = jnp.sum(ring[:, 2]) / jnp.maximum(filled, 1)
     passes = j * jnp.minimum(bs, n_valid) / n_valid.astype(jnp.float32)
     return state, {"minibatches": j, "epochs": passes,
-                   "train_acc": window_acc(ring), "loss": loss}
+                   "train_acc": window_acc(ring), "loss": loss, **_surf_summary(cfg, su)}
+
+
+def _surf_summary(cfg: RewardConfig, sums: jax.Array) -> dict:
+    if cfg.surf is None:
+        return {}
+    from varp_jax import surf
+
+    return surf.summary(sums)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
-           key: jax.Array, cfg: RewardConfig, epochs: jax.Array) -> tuple[RewardState, dict]:
+           key: jax.Array, cfg: RewardConfig, epochs: jax.Array, unl_table: PrefTable | None = None,
+           n_unl: jax.Array | None = None) -> tuple[RewardState, dict]:
+    unl = None
+    if cfg.surf is not None:  # the session's unlabelled pairs; PEBBLE's key stream is left as it was
+        from varp_jax import surf
+
+        unl = surf.prepare(unl_table, n_unl, jax.random.fold_in(key, 52), cfg, state.step)
     if cfg.session_minibatches is not None:
-        return _train_budget(state, prefs, n_valid, policy, key, cfg)
+        return _train_budget(state, prefs, n_valid, policy, key, cfg, unl)
     n_pad = prefs.label.shape[0]
     e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
     nb_max = -(-n_pad // bs)
@@ -372,7 +400,7 @@ def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Seg
     valid = jnp.arange(n_pad) < n_valid
 
     def epoch(carry):
-        state, key, ep, _, _ = carry
+        state, key, ep = carry[:3]
         key, kp, kq = jax.random.split(key, 3)
         # Per-member permutation of the valid pairs (B-Pref shuffles per member); invalid sort last.
         u = jnp.where(valid[None], jax.random.uniform(kp, (e, n_pad)), 2.0)
@@ -392,27 +420,27 @@ def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Seg
             pol_e = None if policy is None else jax.tree.map(lambda x: x[pi], policy)
 
             def do(s):
-                s2, mt = _step(s, prefs_e, pol_e, cfg)
-                return s2, (mt["correct"], mt["n_hard"], mt["loss"])
+                s2, mt = _step(s, prefs_e, pol_e, cfg, unl)
+                return s2, (mt["correct"], mt["n_hard"], mt["loss"], mt["surf"])
 
             def skip(s):
                 zi = jnp.zeros((e,), jnp.int32)
-                return s, (zi, zi, jnp.zeros((e,), jnp.float32))
+                return s, (zi, zi, jnp.zeros((e,), jnp.float32), jnp.zeros(4, jnp.float32))
 
             return jax.lax.cond(j < nb, do, skip, state)
 
         xs = (jnp.arange(nb_max), idx, ok, pol_idx)
-        state, (corr, nh, loss) = jax.lax.scan(minibatch, state, xs)
+        state, (corr, nh, loss, su) = jax.lax.scan(minibatch, state, xs)
         acc = jnp.sum(corr) / jnp.maximum(jnp.sum(nh), 1)
-        return state, key, ep + 1, acc, jnp.sum(loss) / (nb * e)
+        return state, key, ep + 1, acc, jnp.sum(loss) / (nb * e), carry[5] + jnp.sum(su, axis=0)
 
     def cond(carry):
         return (carry[2] < epochs) & (carry[3] <= cfg.early_stop_acc)
 
     zero = jnp.zeros((), jnp.float32)
-    carry = (state, key, jnp.zeros((), jnp.int32), zero, zero)
-    state, _, ep, acc, loss = jax.lax.while_loop(cond, epoch, carry)
-    return state, {"epochs": ep, "train_acc": acc, "loss": loss}
+    carry = (state, key, jnp.zeros((), jnp.int32), zero, zero, jnp.zeros(4, jnp.float32))
+    state, _, ep, acc, loss, su = jax.lax.while_loop(cond, epoch, carry)
+    return state, {"epochs": ep, "train_acc": acc, "loss": loss, **_surf_summary(cfg, su)}
 
 
 def pad_size(n: int) -> int:
@@ -422,8 +450,8 @@ def pad_size(n: int) -> int:
 
 
 def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_segments: Segments | None,
-          key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None
-          ) -> tuple[RewardState, dict]:
+          key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None,
+          unlabelled: tuple[PrefTable, int] | None = None) -> tuple[RewardState, dict]:
     """B-Pref ``train_reward`` epochs in ONE device call: ``while`` over epochs (stops early when the
     training accuracy exceeds ``cfg.early_stop_acc``) of a ``scan`` over minibatches of
     ``cfg.batch_size`` pairs, each member on its own permutation of the buffer; each minibatch also
@@ -441,7 +469,11 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
     cut in turn from its own permutation of the labelled pairs and cycled, so the cost does not
     depend on how many pairs are labelled (one program per padded buffer size, as above). It returns
     ``{"minibatches", "epochs"`` (passes over the pairs, fractional)``, "train_acc", "loss"}``, the
-    last two over the last ``session_stop_window`` (or :data:`REPORT_WINDOW`) minibatches."""
+    last two over the last ``session_stop_window`` (or :data:`REPORT_WINDOW`) minibatches.
+
+    With ``cfg.surf`` (SURF, :mod:`varp_jax.surf`): ``unlabelled = (table, n)``, the unlabelled pairs
+    as :meth:`PreferenceBuffer.device_arrays` gives them; every step adds their pseudo-labelled
+    term and crops every segment, and the result adds ``surf_kept`` and ``surf_pseudo_acc``."""
     if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
         raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
     if cfg.session_stop_window is not None and cfg.session_stop_window < 1:
@@ -469,7 +501,12 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
     if policy_segments is not None:
         policy_segments = Segments(*(jnp.asarray(x) for x in policy_segments))
     epochs = cfg.epochs if epochs is None else epochs
-    return _train(state, prefs, jnp.asarray(n), policy_segments, key, cfg, jnp.asarray(epochs))
+    if (cfg.surf is None) != (unlabelled is None):
+        raise ValueError("SURF's training (cfg.surf) takes the unlabelled pairs (unlabelled=(table, n)); "
+                         "PEBBLE's takes none")
+    unl_table, n_unl = (None, None) if unlabelled is None else (unlabelled[0], jnp.asarray(unlabelled[1]))
+    return _train(state, prefs, jnp.asarray(n), policy_segments, key, cfg, jnp.asarray(epochs),
+                  unl_table, n_unl)
 
 
 @partial(jax.jit, static_argnames=("chunk", "net"))

@@ -72,12 +72,15 @@ class Checkpointing:
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self._recent_on_host()[-100:],
                 "act_key": None if self.act_key is None else np.asarray(self.act_key),
-                "eval_owed": self._eval_owed, "eval": self._eval_snapshot()}
+                "eval_owed": self._eval_owed, "eval": self._eval_snapshot(),
+                "unlabelled": None if self.unlabelled is None else self.unlabelled.state_dict(copy=False)}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
         self.step, self.episodes = int(host["step"]), int(host["episodes"])
         self.store.load_state_dict(host["store"])
         self.prefs.load_state_dict(host["prefs"])
+        if self.unlabelled is not None and host.get("unlabelled") is not None:  # --method surf
+            self.unlabelled.load_state_dict(host["unlabelled"])
         self.schedule.load_state_dict(host["schedule"])
         self.rng.bit_generator.state = host["rng"]
         if "metrics_rng" in host:  # absent in checkpoints written before it existed

@@ -35,6 +35,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
     """Holds a run's state; :meth:`run` trains to ``steps`` (resuming from a checkpoint if asked)."""
 
     device: jax.Device | None = None  # see __init__; subclasses that skip __init__ keep the default
+    unlabelled: PreferenceBuffer | None = None  # --method surf's unlabelled pairs (_init_host_side)
 
     def __init__(self, r: Resolved, pool: EnvPool | None = None, labeller: Any = None,
                  device: jax.Device | None = None):
@@ -87,6 +88,8 @@ class Trainer(Phases, Evaluation, Checkpointing):
         r = self.r
         self.store = EpisodeStore(max_size=store_size)
         self.prefs = PreferenceBuffer(capacity=max(r.feedback.max_feedback, 1))
+        surf = r.reward.surf  # --method surf: its unlabelled pairs (their labels: the teacher's, for metrics)
+        self.unlabelled = None if surf is None else PreferenceBuffer(capacity=surf.unlabelled_capacity)
         self.schedule = FeedbackSchedule(r.feedback)
         self.rng = np.random.default_rng(r.run.seed)
         # metrics draw their pairs from their own stream, so --log-every never changes the training run

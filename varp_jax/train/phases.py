@@ -15,7 +15,7 @@ import numpy as np
 from jax.tree_util import Partial
 
 from varp_jax import reward_model as rm
-from varp_jax import sac
+from varp_jax import sac, surf
 from varp_jax.entropy import knn_distance
 from varp_jax.labelling.cache import label_cached
 from varp_jax.metrics import misalignment, preference_accuracy
@@ -79,17 +79,25 @@ class Phases:
         n = self.schedule.num_queries()
         rule = self.schedule.rule()
         prob_fn = None if rule == "uniform" else Partial(self._pref_probs, self.reward_state.params)
-        pairs = select_queries(self.store, n, r.feedback, self.rng, prob_fn=prob_fn, rule=rule)
-        queries = pairs.query_pairs(r.task, self.store)
+        scfg = r.reward.surf  # --method surf: longer windows stored, their centres labelled
+        fb = r.feedback if scfg is None else surf.query_config(r.feedback, scfg)
+        pairs = select_queries(self.store, n, fb, self.rng, prob_fn=prob_fn, rule=rule)
+        shown = pairs if scfg is None else surf.core_view(pairs, scfg)
+        queries = shown.query_pairs(r.task, self.store)
         for q in queries:
             q.image_a, q.image_b = self._images(q.meta["extras_a"]), self._images(q.meta["extras_b"])
-        labels = label_cached(self.labeller, queries, pairs, self.out)
-        ret_a, ret_b = pairs.a["true_rewards"].sum(1), pairs.b["true_rewards"].sum(1)
+        labels = label_cached(self.labeller, queries, shown, self.out)
+        ret_a, ret_b = shown.a["true_rewards"].sum(1), shown.b["true_rewards"].sum(1)
         stored = self.prefs.add(pairs.a["obs"], pairs.a["act"], pairs.b["obs"], pairs.b["act"], labels,
                                 mask_a=pairs.a["mask"], mask_b=pairs.b["mask"], labeller=self.labeller.name,
                                 true_return_a=ret_a, true_return_b=ret_b, key_a=_segment_keys(pairs.a),
                                 key_b=_segment_keys(pairs.b))
         self.schedule.record(self.step, n, stored)
+        unlabelled = None
+        if scfg is not None:
+            surf.collect_unlabelled(self.unlabelled, self.store, n * scfg.inv_label_ratio, fb, scfg, self.rng,
+                                    _segment_keys)
+            unlabelled = self.unlabelled.device_arrays() if len(self.unlabelled) else None
         policy = None
         if r.lam > 0:
             policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
@@ -97,9 +105,12 @@ class Phases:
         if len(self.prefs) > 0:
             pairs_dev, n_pairs = self.prefs.device_arrays()
             self.reward_state, info = rm.train(self.reward_state, pairs_dev, policy, self._split(),
-                                               r.reward, epochs=r.reward_epochs, n_valid=n_pairs)
+                                               r.reward, epochs=r.reward_epochs, n_valid=n_pairs,
+                                               unlabelled=unlabelled)
         host = dict(session_queries=float(n), session_labelled=float(stored),
                     label_accuracy=preference_accuracy(labels, ret_a, ret_b))
+        if scfg is not None:
+            host["unlabelled_pairs"] = float(len(self.unlabelled))
         self._reward_pending = (self.step, info, host)
         if not r.run.async_feedback:
             self.settle_reward()  # the loss is checked before the buffer is relabelled with it
