@@ -5,7 +5,10 @@ texts). Bad input is refused before any work starts with a message starting ``er
 code 1 (tyro's own parse errors, e.g. an unknown ``--method``, exit 2). SIGINT (Ctrl-C) or SIGTERM
 (``timeout``) writes a checkpoint at the next safe step and exits with code 130; ``--resume``
 continues from it. A second signal stops at once without a checkpoint (also code 130; ``--resume``
-then continues from the latest checkpoint).
+then continues from the latest checkpoint). A write that fails (a full disk, no permission, an I/O
+error) stops the run with one message (what, where, the space needed and free, the last good checkpoint,
+the command that resumes) and exit code 74 (EX_IOERR); ``--resume`` finding no checkpoint that loads
+says what it tried and exits 1.
 """
 
 from __future__ import annotations
@@ -118,11 +121,16 @@ def _train(cfg: RunConfig, rs: list) -> dict | list[dict]:
 
 def cli(argv: list[str] | None = None) -> None:
     """The command line: parse ``argv`` (default ``sys.argv``), run, exit 0; 130 after a signal (with
-    a checkpoint after the first, at once without one after a second). Never returns."""
-    from varp_jax.run_io import RunInterrupted
+    a checkpoint after the first, at once without one after a second); 74 after a write that failed.
+    Never returns."""
+    from varp_jax.run_io import RunDirError, RunInterrupted, resume_command
 
     try:
         main(tyro.cli(RunConfig, description=__doc__, args=argv))
+    except RunDirError as e:  # a write failed (74: EX_IOERR), or --resume found no checkpoint that loads (1)
+        sys.stdout.flush()
+        print(e.report(resume_command(sys.argv[1:] if argv is None else argv)), file=sys.stderr, flush=True)
+        sys.exit(e.exit_code)
     except RunInterrupted as e:  # SIGINT/SIGTERM: a checkpoint was written first
         print(f"interrupted: {e}", file=sys.stderr)
         sys.exit(130)

@@ -6,7 +6,9 @@ written with a single ``os.write`` on an ``O_APPEND`` descriptor, so a line is e
 there or (after a crash mid-write) a torn fragment at the very end; fragments and other
 unreadable lines are skipped on load and counted in ``n_bad_lines``. Writes are flushed
 immediately (``fsync`` optional). Several processes may append to one store (a shared cache):
-``get`` re-reads whatever other writers appended since the last read before reporting a miss.
+``get`` re-reads whatever other writers appended since the last read before reporting a miss. A write
+that fails (no space, no permission) raises :class:`varp_jax.run_io.RunWriteError`: the records before it
+stay as they were, and at most a torn fragment of the failed one is left at the end (skipped on load).
 
 :func:`label_cached` labels a feedback session's queries through it: a scripted teacher's answers are
 stored here too (keyed by a hash of the two segments), so a resumed run asks no pair twice.
@@ -43,14 +45,16 @@ def query_key(payload: dict) -> str:
 class LabelStore:
     """A ``labels.jsonl`` file with an in-memory index ``key -> record`` (last record wins)."""
 
-    def __init__(self, path: str | Path, fsync: bool = False) -> None:
+    def __init__(self, path: str | Path, fsync: bool = False, run_dir: str | Path | None = None) -> None:
         """Open (creating parent folders) and index ``path``.
 
         Args:
             path: the JSON-lines file.
             fsync: ``os.fsync`` after every record (survives power loss, slower).
+            run_dir: the run that writes it (named in a failed write's report; default: the file's folder).
         """
         self.path = Path(path).expanduser()
+        self.run_dir = Path(run_dir) if run_dir is not None else self.path.parent
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fsync = fsync
         self.n_bad_lines = 0
@@ -70,7 +74,10 @@ class LabelStore:
         with open(self.path, "rb") as f:
             f.seek(size - 1)
             if f.read(1) != b"\n":
-                os.write(self._fd, b"\n")
+                try:
+                    os.write(self._fd, b"\n")
+                except OSError:  # a full disk: the store stays readable, and put() starts a new line itself
+                    pass
 
     def _read_new(self) -> None:
         """Index complete lines appended since the last read (a trailing partial line is left)."""
@@ -115,11 +122,19 @@ class LabelStore:
         """Append one record (must have a ``"key"``) and flush it to the file."""
         line = (json.dumps(record, ensure_ascii=False, separators=(",", ":")) + "\n").encode("utf-8")
         with self._lock:
-            if not self._ends_with_newline():  # another writer crashed mid-line
-                line = b"\n" + line
-            os.write(self._fd, line)
-            if self.fsync:
-                os.fsync(self._fd)
+            try:
+                if not self._ends_with_newline():  # another writer crashed mid-line
+                    line = b"\n" + line
+                view = memoryview(line)
+                while view:  # a short write (a nearly full disk) goes on with the rest
+                    view = view[os.write(self._fd, view):]
+                if self.fsync:
+                    os.fsync(self._fd)
+            except OSError as e:
+                from varp_jax.run_io import RunWriteError
+
+                raise RunWriteError(f"a label record ({record['key'][:12]}...)", self.path, e,
+                                    run_dir=self.run_dir, needed=len(line)) from e
             key = record["key"]
             if key not in self._index:
                 self._order.append(key)

@@ -48,7 +48,8 @@ class _VLMLabellerBase:
         self.store = LabelStore(self.run_dir / "labels.jsonl", fsync=cfg.fsync)
         self.shared = None
         if cfg.cache_dir is not None:
-            self.shared = LabelStore(Path(cfg.cache_dir).expanduser() / "labels.jsonl", fsync=cfg.fsync)
+            self.shared = LabelStore(Path(cfg.cache_dir).expanduser() / "labels.jsonl", fsync=cfg.fsync,
+                                     run_dir=self.run_dir)
         self._lock = threading.Lock()
         paid = [r for r in self.store.records() if not r.get("from_shared_cache")]
         self._run_queries = len(paid)

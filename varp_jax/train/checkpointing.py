@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from varp_jax.run_io import holds_run_dir
 from varp_jax.train.seeds import host_device
 
 
@@ -72,7 +73,7 @@ class Checkpointing:
                 "rng": self.rng.bit_generator.state, "metrics_rng": self.metrics_rng.bit_generator.state,
                 "recent": self._recent_on_host()[-100:],
                 "act_key": None if self.act_key is None else np.asarray(self.act_key),
-                "eval_owed": self._eval_owed, "eval": self._eval_snapshot(),
+                "eval_owed": self._eval_owed, "eval": self._eval_snapshot(), "sac_info": dict(self.sac_info),
                 "unlabelled": None if self.unlabelled is None else self.unlabelled.state_dict(copy=False)}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
@@ -87,6 +88,8 @@ class Checkpointing:
             self.metrics_rng.bit_generator.state = host["metrics_rng"]
         self.recent = list(host["recent"])
         self._eval_owed = host.get("eval_owed")  # absent in checkpoints written before --async-eval
+        # the last SAC losses, shown by the rows before the resumed run's first SAC call (absent in older)
+        self.sac_info = dict(host.get("sac_info") or {})
         ev = host.get("eval") or {}  # where the evaluation pool stood (absent in older checkpoints)
         self._eval_resets, self._eval_snaps = int(ev.get("resets", 0)), ev.get("envs")
 
@@ -102,16 +105,26 @@ class Checkpointing:
         return self.jax_state()
 
     def maybe_resume(self) -> None:
+        """``--resume``: remove what unfinished checkpoints left, restore the newest checkpoint that is
+        whole (a damaged one is skipped with a warning and a ``checkpoint_skipped`` event; see
+        :meth:`Checkpointer.restore`) and drop the rows logged after it."""
         if not self.r.run.resume:
             return
-        resumed = self.resumed = self.ckpt.latest() is not None
+        # no save of this run is under way; holding the run directory, no other process writes one
+        gone = self.ckpt.remove_stale(everyone=holds_run_dir(self.out), own=True)
+        if gone:
+            print(f"removed {len(gone)} unfinished checkpoint folder(s): {', '.join(t.name for t in gone)}")
+        resumed = self.resumed = bool(self.ckpt.candidates())
         if resumed:
             self.load(*self.ckpt.restore(self._restore_like))
-            print(f"resumed from step {self.step:,} ({self.out / 'checkpoints'})")
+            print(f"resumed from step {self.step:,} ({self.ckpt.restored})")
         else:
             print(f"no checkpoint under {self.out / 'checkpoints'}; starting from step 0")
         # rows logged after the checkpoint (or all rows, without one) are re-logged by this run
         self.log.truncate_after(self.step)
+        for path, why in self.ckpt.skipped:
+            self.log.write("events", {"step": self.step, "event": "checkpoint_skipped",
+                                      "checkpoint": path.name, "reason": why})
         if resumed:
             self.log.write("events", {"step": self.step, "event": "resumed"})
         owed, self._eval_owed = self._eval_owed, None
