@@ -1,8 +1,9 @@
 """Studies: ``python -m experiments.study run studies/NAME.toml`` and ``... report results/NAME``.
 
-A study file (TOML, ``docs/studies.md`` has the format) names its cells (task x method x agent
-form x lam x segment kind x steps, plus any other :class:`~varp_jax.config.RunConfig` field), the
-seeds, and the paper's claims that the report checks.
+A study file (TOML, ``docs/studies.md`` has the format; parsed by ``experiments/study_file.py``)
+names its cells, explicitly (``[[cells]]``) or as grids (``[[grids]]``: the product of lists of tasks,
+methods, lams, agent-term forms or any other :class:`~varp_jax.config.RunConfig` field), the seeds,
+and the paper's claims that the report checks.
 
 ``run`` trains the cells that are not complete yet. A cell is complete when
 ``results/NAME/CELL/seed<k>/summary.json`` exists for every requested seed. Each cell runs as one
@@ -11,7 +12,8 @@ seeds, and the paper's claims that the report checks.
 (success, error or signal) its small files (config.json, eval.jsonl, metrics.jsonl, summary.json;
 never checkpoints) are copied into ``results/NAME/CELL/seed<k>/``, with the provenance (commit,
 hardware, date, command) added to that config.json under ``"study"``. ``--jobs N`` runs N cells
-at once; ``--ray`` dispatches the seeds through ``experiments.sweep``'s Ray runner instead.
+at once; ``--ray`` dispatches every missing seed as a Ray task instead, on a local Ray or a
+cluster (``experiments/study_ray.py``).
 SIGINT/SIGTERM is forwarded to the running cells (they checkpoint and exit 130), their files are
 harvested, and the command exits 130.
 
@@ -24,253 +26,34 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import json
-import math
 import os
 import platform
-import re
 import shlex
 import shutil
 import signal
 import subprocess
 import sys
 import time
-import tomllib
 import typing
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
 import tyro
 
+# the study file's types and parser (experiments/study_file.py), re-exported for the runner's users
+from experiments.study_file import METRICS as METRICS
+from experiments.study_file import Cell as Cell
+from experiments.study_file import Claim as Claim
+from experiments.study_file import Study as Study
+from experiments.study_file import StudyError as StudyError
+from experiments.study_file import load_study as load_study
+from experiments.study_file import parse_study as parse_study
 from varp_jax.config import RunConfig
 
-#: Top-level keys of a study file (anything else is refused, so a typo is not silently ignored).
-STUDY_KEYS = {"name", "description", "seeds", "min_seeds", "final_evals", "defaults", "cells", "claims",
-              "ray"}
-#: Keys of a cell besides RunConfig fields.
-CELL_KEYS = {"name", "label"}
-#: RunConfig fields the runner sets itself.
-RUNNER_FIELDS = {"seed", "seeds", "out", "resume", "lams", "agent_terms", "run_names"}
-#: Keys of the ``[ray]`` table.
-RAY_KEYS = {"gpus_per_trial", "cpus_per_trial", "env", "max_retries"}
 #: Small files of a run directory copied into results/ (checkpoints never are).
 HARVEST_FILES = ("config.json", "eval.jsonl", "metrics.jsonl", "summary.json")
-#: Claim kinds and their required keys (``docs/studies.md`` gives the verdict rules).
-CLAIM_KINDS: dict[str, set[str]] = {
-    "relative_gain": {"treatment", "baseline", "metric", "low"},
-    "lower": {"treatment", "baseline", "metric"},
-    "less_than": {"cell", "metric", "value"},
-    "value": {"cell", "metric", "low", "high"},
-}
-CLAIM_KEYS = {"kind", "text", "treatment", "baseline", "cell", "metric", "low", "high", "value"}
-#: Metrics a claim may name: (source file, column, how a seed's value is taken from its rows):
-#: ``final`` the mean of the last ``final_evals`` rows, ``drop`` the largest fall below the running
-#: maximum (a measure of instability).
-METRICS: dict[str, tuple[str, str, str]] = {
-    "return": ("eval", "eval_return", "final"),
-    "success": ("eval", "eval_success", "final"),
-    "misalignment": ("metrics", "misalignment", "final"),
-    "episode_return": ("metrics", "episode_return", "final"),
-    "return_drop": ("eval", "eval_return", "drop"),
-    "success_drop": ("eval", "eval_success", "drop"),
-}
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
-
-
-class StudyError(SystemExit):
-    """Bad study file or request; the message starts with ``error:`` (exit code 1 from the CLI)."""
-
-    def __init__(self, msg: str):
-        super().__init__(msg if msg.startswith("error:") else f"error: {msg}")
-
-
-# ---------------------------------------------------------------------------------- study file
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One configuration of a study: RunConfig fields (``fields``) trained for every seed."""
-
-    name: str
-    fields: dict[str, Any]
-    label: str = ""
-
-    @property
-    def task(self) -> str:
-        return str(self.fields.get("task", RunConfig.task))
-
-
-@dataclass(frozen=True)
-class Claim:
-    kind: str
-    text: str
-    metric: str
-    treatment: str | None = None
-    baseline: str | None = None
-    cell: str | None = None
-    low: float | None = None
-    high: float | None = None
-    value: float | None = None
-
-
-@dataclass(frozen=True)
-class Study:
-    name: str
-    seeds: tuple[int, ...]
-    min_seeds: int
-    cells: tuple[Cell, ...]
-    claims: tuple[Claim, ...] = ()
-    description: str = ""
-    final_evals: int = 1
-    """The final value of a seed: the mean of its last ``final_evals`` evaluations."""
-    ray: dict[str, Any] = field(default_factory=dict)
-    path: Path | None = None
-
-    def cell(self, name: str) -> Cell:
-        for c in self.cells:
-            if c.name == name:
-                return c
-        raise StudyError(f"study {self.name} has no cell {name!r}; its cells: {', '.join(self.cell_names)}")
-
-    @property
-    def cell_names(self) -> list[str]:
-        return [c.name for c in self.cells]
-
-
-def _check_fields(where: str, d: dict[str, Any], *, extra: set[str] = frozenset()) -> dict[str, Any]:
-    from experiments.sweep import _type_ok
-
-    hints = typing.get_type_hints(RunConfig)
-    out = {}
-    for k, v in d.items():
-        if k in extra:
-            continue
-        if k in RUNNER_FIELDS:
-            raise StudyError(f"{where}.{k} is set by the study runner (seeds come from 'seeds', run "
-                             f"directories from the cell name)")
-        if k not in hints:
-            raise StudyError(f"{where}.{k}: RunConfig has no field {k!r} (python -m experiments.run --help "
-                             f"lists them)")
-        if not _type_ok(v, hints[k]):
-            raise StudyError(f"{where}.{k} = {v!r} does not fit the field's type {hints[k]}")
-        out[k] = tuple(v) if isinstance(v, list) else v
-    return out
-
-
-def _int_list(raw: dict[str, Any], key: str) -> tuple[int, ...]:
-    v = raw.get(key)
-    if (not isinstance(v, list) or not v
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in v)):
-        raise StudyError(f"'{key}' must be a non-empty list of integers >= 0, got {v!r}")
-    if len(set(v)) != len(v):
-        raise StudyError(f"'{key}' lists a seed twice: {v!r}")
-    return tuple(v)
-
-
-def _number(where: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise StudyError(f"{where} must be a number, got {v!r}")
-    return float(v)
-
-
-def _parse_claim(i: int, raw: Any, cells: set[str]) -> Claim:
-    where = f"claims[{i}]"
-    if not isinstance(raw, dict):
-        raise StudyError(f"{where} must be a table")
-    unknown = sorted(set(raw) - CLAIM_KEYS)
-    if unknown:
-        raise StudyError(f"{where}: unknown key(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(sorted(CLAIM_KEYS))}")
-    kind = raw.get("kind")
-    if kind not in CLAIM_KINDS:
-        raise StudyError(f"{where}.kind = {kind!r}; known kinds: {', '.join(CLAIM_KINDS)}")
-    missing = sorted(CLAIM_KINDS[kind] - set(raw))
-    if missing:
-        raise StudyError(f"{where} ({kind}) needs {', '.join(missing)}")
-    if raw["metric"] not in METRICS:
-        raise StudyError(f"{where}.metric = {raw['metric']!r}; known: {', '.join(METRICS)}")
-    for k in ("treatment", "baseline", "cell"):
-        if k in raw and raw[k] not in cells:
-            raise StudyError(f"{where}.{k} = {raw[k]!r} is not a cell of the study; cells: "
-                             f"{', '.join(sorted(cells))}")
-    text = raw.get("text", "")
-    if not isinstance(text, str):
-        raise StudyError(f"{where}.text must be a string")
-    nums = {k: _number(f"{where}.{k}", raw[k]) for k in ("low", "high", "value") if k in raw}
-    if "low" in nums and "high" in nums and nums["low"] > nums["high"]:
-        raise StudyError(f"{where}: low {nums['low']} > high {nums['high']}")
-    return Claim(kind=kind, text=text, metric=raw["metric"], treatment=raw.get("treatment"),
-                 baseline=raw.get("baseline"), cell=raw.get("cell"), **nums)
-
-
-def parse_study(raw: dict[str, Any], *, path: Path | None = None) -> Study:
-    """Check a raw study dict and turn it into a :class:`Study`; raises :class:`StudyError`."""
-    unknown = sorted(set(raw) - STUDY_KEYS)
-    if unknown:
-        raise StudyError(f"unknown study key(s) {', '.join(unknown)}; known: {', '.join(sorted(STUDY_KEYS))}")
-    name = raw.get("name")
-    if not isinstance(name, str) or not NAME_RE.match(name):
-        raise StudyError(f"'name' must be a name of letters, digits and ._+- , got {name!r}")
-    seeds = _int_list(raw, "seeds")
-    min_seeds = raw.get("min_seeds", len(seeds))
-    if isinstance(min_seeds, bool) or not isinstance(min_seeds, int) or not 1 <= min_seeds <= len(seeds):
-        raise StudyError(f"'min_seeds' must be an integer from 1 to the number of seeds ({len(seeds)}), "
-                         f"got {min_seeds!r}")
-    final_evals = raw.get("final_evals", 1)
-    if isinstance(final_evals, bool) or not isinstance(final_evals, int) or final_evals < 1:
-        raise StudyError(f"'final_evals' must be an integer >= 1, got {final_evals!r}")
-    defaults = raw.get("defaults", {})
-    if not isinstance(defaults, dict):
-        raise StudyError("'defaults' must be a table of RunConfig fields")
-    defaults = _check_fields("defaults", defaults)
-    cells_raw = raw.get("cells")
-    if not isinstance(cells_raw, list) or not cells_raw:
-        raise StudyError("a study needs at least one [[cells]] table (name, task, method, ...)")
-    cells: list[Cell] = []
-    for i, c in enumerate(cells_raw):
-        if not isinstance(c, dict):
-            raise StudyError(f"cells[{i}] must be a table")
-        cname = c.get("name")
-        if not isinstance(cname, str) or not NAME_RE.match(cname):
-            raise StudyError(f"cells[{i}].name must be a name of letters, digits and ._+- (a folder name), "
-                             f"got {cname!r}")
-        if cname in {x.name for x in cells}:
-            raise StudyError(f"two cells are named {cname!r}")
-        label = c.get("label", "")
-        if not isinstance(label, str):
-            raise StudyError(f"cells[{i}].label must be a string")
-        f = dict(defaults, **_check_fields(f"cells[{i}] ({cname})", c, extra=CELL_KEYS))
-        if "task" not in f or "method" not in f:
-            raise StudyError(f"cell {cname} needs a task and a method (in the cell or in [defaults])")
-        cells.append(Cell(name=cname, fields=f, label=label or cname))
-    names = {c.name for c in cells}
-    claims_raw = raw.get("claims", [])
-    if not isinstance(claims_raw, list):
-        raise StudyError("'claims' must be a list of [[claims]] tables")
-    claims = tuple(_parse_claim(i, c, names) for i, c in enumerate(claims_raw))
-    ray = raw.get("ray", {})
-    if not isinstance(ray, dict) or set(ray) - RAY_KEYS:
-        raise StudyError(f"'ray' must be a table with keys among {', '.join(sorted(RAY_KEYS))}, got {ray!r}")
-    desc = raw.get("description", "")
-    if not isinstance(desc, str):
-        raise StudyError("'description' must be a string")
-    return Study(name=name, seeds=seeds, min_seeds=min_seeds, cells=tuple(cells), claims=claims,
-                 description=desc, final_evals=final_evals, ray=dict(ray), path=path)
-
-
-def load_study(path: str | Path) -> Study:
-    """Read and check a study file (TOML)."""
-    p = Path(path)
-    if not p.is_file():
-        raise StudyError(f"no study file at {p} (the study files are in studies/*.toml)")
-    if p.suffix.lower() != ".toml":
-        raise StudyError(f"{p}: a study file is a .toml file")
-    try:
-        raw = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise StudyError(f"{p} does not parse as TOML: {e}") from None
-    return parse_study(raw, path=p)
 
 
 def validate_cells(study: Study, cells: Sequence[Cell], *, small: bool = False) -> None:
@@ -718,13 +501,13 @@ class Runner:
         return failed
 
 
-def run_ray(study: Study, paths: Paths, plan: Sequence[tuple[Cell, list[SeedState]]], *, small: bool,
-            address: str | None, log: Callable[[str], None] = print) -> dict[str, int]:
-    """Dispatch every missing seed as one ``experiments.sweep`` trial (a Ray task running
-    ``experiments.run.main``), then harvest. Returns ``{cell: 1}`` for cells with a failed seed."""
-    from experiments import sweep
+def ray_trials(paths: Paths, plan: Sequence[tuple[Cell, Sequence[SeedState]]], *, small: bool = False
+               ) -> list[tuple[Cell, int, Any]]:
+    """``(cell, seed, experiments.study_ray.Trial)`` of every missing seed: one run of one seed into
+    ``<runs>/<cell>/s<seed>`` (resumed when it holds a run)."""
+    from experiments.study_ray import Trial
 
-    trials = []
+    out = []
     for cell, states in plan:
         for st in states:
             if st.state not in ("new", "resume"):
@@ -732,23 +515,27 @@ def run_ray(study: Study, paths: Paths, plan: Sequence[tuple[Cell, list[SeedStat
             cfg = dataclasses.replace(cell_config(cell, seeds=[st.seed], out="", small=small), seeds=None,
                                       seed=st.seed, out=str(paths.run(cell.name, st.seed)),
                                       resume=st.state == "resume")
-            trials.append(sweep.Trial(name=f"{cell.name}/s{st.seed}", task=cell.task,
-                                      method=str(cell.fields["method"]), lam=float(cfg.lam or 0.0),
-                                      seed=st.seed, cfg=cfg))
-    r = study.ray
-    spec = sweep.SweepSpec(name=study.name, tasks=tuple({c.task for c, _ in plan}),
-                           methods=tuple({str(c.fields["method"]) for c, _ in plan}), seeds=study.seeds,
-                           out=paths.runs, gpus_per_trial=float(r.get("gpus_per_trial", 0.0)),
-                           cpus_per_trial=float(r.get("cpus_per_trial", 1.0)), env=dict(r.get("env", {})),
-                           max_retries=int(r.get("max_retries", 0)))
+            out.append((cell, st.seed, Trial(name=f"{cell.name}/s{st.seed}", cfg=cfg)))
+    return out
+
+
+def run_ray(study: Study, paths: Paths, plan: Sequence[tuple[Cell, list[SeedState]]], *, small: bool,
+            address: str | None, max_concurrent: int | None = None, num_cpus: int | None = None,
+            init_kwargs: dict[str, Any] | None = None, log: Callable[[str], None] = print) -> dict[str, int]:
+    """Dispatch every missing seed as one Ray task running ``experiments.run.main``
+    (:mod:`experiments.study_ray`, sized by the study's ``[ray]`` table), then harvest. Returns
+    ``{cell: 1}`` for cells with a failed seed."""
+    from experiments.study_ray import run_trials
+
+    trials = ray_trials(paths, plan, small=small)
     t0 = time.time()
-    errors = sweep.run_trials(spec, trials, address=address, log=log) if trials else {}
+    errors = run_trials([t for _, _, t in trials], study.ray, address=address, num_cpus=num_cpus,
+                        max_concurrent=max_concurrent, init_kwargs=init_kwargs, log=log) if trials else {}
     failed: dict[str, int] = {}
-    for t in trials:
-        cell = study.cell(t.name.split("/")[0])
+    for cell, seed, t in trials:
         argv = [sys.executable, "-m", "experiments.run", *cli_args(t.cfg, cell.fields)]
         prov = provenance(argv, 1 if t.name in errors else 0, t0, via="ray")
-        lines = harvest(paths, cell, [t.seed], prov)
+        lines = harvest(paths, cell, [seed], prov)
         log(f"[{'FAILED' if t.name in errors else 'done'}] {t.name}: " + "; ".join(lines))
         if t.name in errors:
             failed[cell.name] = 1
@@ -760,14 +547,18 @@ def plan_study(study: Study, paths: Paths, cells: Sequence[Cell], seeds: Sequenc
     return [(c, seed_states(paths, c, seeds)) for c in cells]
 
 
-def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | None = None, jobs: int = 1,
-              small: bool = False, dry_run: bool = False, ray: bool = False, address: str | None = None,
-              results: str | Path = "results", runs: str | Path = "runs/study",
-              log: Callable[[str], None] = print, groups: bool = True) -> int:
+def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | None = None,
+              jobs: int | None = None, small: bool = False, dry_run: bool = False, ray: bool = False,
+              address: str | None = None, results: str | Path = "results", runs: str | Path = "runs/study",
+              log: Callable[[str], None] = print, groups: bool = True, num_cpus: int | None = None,
+              ray_init: dict[str, Any] | None = None) -> int:
     """``study run``: train the missing cells and harvest them. Returns the exit code (0: every
     requested seed of every requested cell is complete; 130 after a signal; 1 otherwise).
-    ``groups``: cells that differ only in ``lam`` and ``agent_term`` train in one process (a run
-    group, :func:`group_cells`); ``False``: one process per cell."""
+    ``jobs``: processes at once (default 1; with ``ray``: trials at once, default as many as the Ray
+    resources allow). ``groups``: cells that differ only in ``lam`` and ``agent_term`` train in one
+    process (a run group, :func:`group_cells`); ``False``: one process per cell. ``ray``: every
+    missing seed is a Ray task (:func:`run_ray`; ``address``, ``num_cpus`` and ``ray_init``, extra
+    ``ray.init`` arguments, are for it)."""
     groups_ = groups and not ray
     chosen = select_cells(study, cells)
     want = parse_seeds(seeds, study)
@@ -789,7 +580,10 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
                 for line in harvest(paths, cell, harvestable, None):
                     log(f"    harvested {line}")
         ls = group_launches(paths, cells_, states, small=small)
-        if dry_run:
+        if dry_run and ray:
+            for c, _, t in ray_trials(paths, [(c, states[c.name]) for c in cells_], small=small):
+                log(f"    ray task {t.name}: " + shlex.join(["experiments.run", *cli_args(t.cfg, c.fields)]))
+        elif dry_run:
             if len(cells_) > 1:
                 names = ", ".join(c.name for c in cells_)
                 log(f"    run group of {len(cells_)} cells: {names} (one process)")
@@ -802,6 +596,13 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
         if groups_:
             for line in why_apart(groups):
                 log(f"  apart: {line}")
+        if ray:
+            from experiments.study_ray import trial_env
+
+            n = len(ray_trials(paths, plan, small=small))
+            r = study.ray
+            log(f"  ray: {n} trial(s), one per seed, {float(r.get('cpus_per_trial', 1.0)):g} CPU / "
+                f"{float(r.get('gpus_per_trial', 0.0)):g} GPU each; worker env {trial_env(r)}")
         return 0
     if not jobs_:
         log(f"study {study.name}: every requested cell is complete; nothing to run")
@@ -809,10 +610,11 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
     t0 = time.time()
     if ray:
         failed = run_ray(study, paths, [(c, s) for c, s in plan if any(j.cell is c for j in jobs_)],
-                         small=small, address=address, log=log)
+                         small=small, address=address, max_concurrent=jobs, num_cpus=num_cpus,
+                         init_kwargs=ray_init, log=log)
         signalled = False
     else:
-        runner = Runner(study, paths, jobs=jobs, log=log)
+        runner = Runner(study, paths, jobs=jobs or 1, log=log)
         failed = runner.run(jobs_)
         signalled = runner.signals > 0
     left = [c.name for c, _ in plan if any(st.state != "done" for st in seed_states(paths, c, want))]
@@ -837,16 +639,20 @@ class RunArgs:
     """Only these cells (default: all)."""
     seeds: str | None = None
     """Comma-separated seeds, e.g. 0,1 (default: the study's)."""
-    jobs: int = 1
-    """Cells run at once (several processes may share one GPU)."""
+    jobs: int | None = None
+    """Processes run at once (default 1; several may share one GPU); with --ray: trials at once
+    (default: as many as the Ray resources allow)."""
     small: bool = False
     """Tiny networks and schedule in every cell (experiments.run --small; for CI)."""
     dry_run: bool = False
     """Print the plan and the commands, run nothing."""
     ray: bool = False
-    """Dispatch the seeds through Ray with experiments.sweep's runner (the [ray] table sizes them)."""
+    """Dispatch every missing seed as a Ray task (the study's [ray] table sizes them; local Ray or a
+    cluster; pip install -e '.[sweep]')."""
     address: str | None = None
-    """Ray cluster address (with --ray; default RAY_ADDRESS, else a local Ray)."""
+    """Ray cluster address (with --ray; e.g. auto or HOST:6379; default RAY_ADDRESS, else a local Ray)."""
+    num_cpus: int | None = None
+    """CPUs of the local Ray (with --ray and no cluster address; default: all of this machine's)."""
     results: str = "results"
     """Folder of the harvested results (results/<study>/<cell>/seed<k>)."""
     runs: str = "runs/study"
@@ -874,13 +680,13 @@ Command = (Annotated[RunArgs, tyro.conf.subcommand("run")]
 
 def main(args: RunArgs | ReportArgs) -> int:
     if isinstance(args, RunArgs):
-        if args.jobs < 1:
+        if args.jobs is not None and args.jobs < 1:
             raise StudyError(f"--jobs must be >= 1, got {args.jobs}")
-        if args.address and not args.ray:
-            raise StudyError("--address is for --ray")
+        if (args.address or args.num_cpus is not None) and not args.ray:
+            raise StudyError("--address and --num-cpus are for --ray")
         return run_study(load_study(args.study), cells=args.cells, seeds=args.seeds, jobs=args.jobs,
                          small=args.small, dry_run=args.dry_run, ray=args.ray, address=args.address,
-                         results=args.results, runs=args.runs, groups=args.groups)
+                         results=args.results, runs=args.runs, groups=args.groups, num_cpus=args.num_cpus)
     from experiments.study_report import write_report
 
     res = Path(args.results)

@@ -2,7 +2,8 @@
 
 Reads only ``results/NAME/CELL/seed<k>/`` (config.json, eval.jsonl, metrics.jsonl, summary.json, as
 ``experiments.study run`` harvests them) and the study file; writes ``report.md`` and PNGs into the
-output folder. The statistics (``docs/studies.md``):
+output folder, with ``results.csv`` (every seed) and ``summary.csv`` (mean and std per cell; both
+``experiments/study_tables.py``). The statistics (``docs/studies.md``):
 
 * a seed is *finished* when its summary.json exists, else *partial* (listed with the steps it reached);
   only finished seeds enter the final values and the claims; curves use every seed that logged a step;
@@ -23,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from experiments.study import METRICS, Cell, Claim, Study
+from experiments.study_file import METRICS, Cell, Claim, Study
+from experiments.study_tables import COLUMNS, cell_summary, seed_rows, tables_md, write_csv
 from varp_jax.run_io import read_jsonl
 
 N_BOOT = 10_000
@@ -148,6 +150,8 @@ class SeedResult:
     eval: list[dict[str, Any]]
     metrics: list[dict[str, Any]]
     finished: bool
+    summary: dict[str, Any] = field(default_factory=dict)
+    """summary.json of a finished seed (``{}`` otherwise)."""
 
     @property
     def steps(self) -> int:
@@ -179,9 +183,11 @@ def load_cell(results: Path, cell: Cell) -> CellResult:
         if not p.name[4:].isdigit() or not (p / "config.json").exists():
             continue
         conf = json.loads((p / "config.json").read_text())
+        done = (p / "summary.json").exists()
+        summary = json.loads((p / "summary.json").read_text()) if done else {}
         out.seeds.append(SeedResult(seed=int(p.name[4:]), config=conf, eval=read_jsonl(p / "eval.jsonl"),
-                                    metrics=read_jsonl(p / "metrics.jsonl"),
-                                    finished=(p / "summary.json").exists()))
+                                    metrics=read_jsonl(p / "metrics.jsonl"), finished=done,
+                                    summary=summary if isinstance(summary, dict) else {}))
     return out
 
 
@@ -439,7 +445,12 @@ def write_report(study: Study, results: str | Path, out: str | Path) -> Path:
                        [[_claim_text(r.claim), r.measured, f"**{r.verdict}**"] for r in cres]), ""]
     else:
         md += ["The study file states no claims.", ""]
-    md += ["### Verdict rules", "", RULES, "## Cells", "",
+    rows = seed_rows([cells[c.name] for c in study.cells], study.seeds)
+    summary = cell_summary(rows, study.seeds)
+    write_csv(out / "results.csv", rows, COLUMNS)
+    if summary:
+        write_csv(out / "summary.csv", summary, list(summary[0]))
+    md += ["### Verdict rules", "", RULES, *tables_md(rows, summary), "## Cells", "",
            *_table(["cell", "label", "task", "method", "agent term", "lam", "segment", "steps", "finished",
                     "partial"],
                    [[f"`{c.name}`", c.label, c.task, str(c.fields.get("method", "")),

@@ -56,7 +56,6 @@ QUICK_START_TESTED = {
     "experiments.run": "tests/test_pipeline.py",
     "experiments.plot": "tests/test_plot.py",
     "experiments.evaluate": "tests/test_user_path.py",
-    "experiments.sweep": "tests/test_sweep.py",
     "experiments.study": "tests/test_study.py",
     "benchmarks.all": "tests/test_benchmarks.py",
 }

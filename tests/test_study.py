@@ -354,7 +354,7 @@ def test_bad_requests(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_ray_dispatch(tmp_path: Path) -> None:
-    """--ray: the seeds go through experiments.sweep's Ray runner and are harvested the same way
+    """--ray: the seeds go through Ray tasks (experiments/study_ray.py) and are harvested the same way
     (slow: a local Ray takes about 20 s to start on 2 cores)."""
     pytest.importorskip("ray")
     lines: list[str] = []
