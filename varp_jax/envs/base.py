@@ -15,6 +15,10 @@ if TYPE_CHECKING:  # imported where used: env workers that never render stay fre
     from varp_jax.camera import Camera
 
 
+class UnknownTaskError(ValueError):
+    """Raised for a task name that no registry knows; the message lists the known ones."""
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     """How to point the sketch/render camera.

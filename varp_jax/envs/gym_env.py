@@ -33,7 +33,15 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from varp_jax.envs.base import CameraSpec, Env, attrs_restore, attrs_snapshot, mj_restore, mj_snapshot
+from varp_jax.envs.base import (
+    CameraSpec,
+    Env,
+    UnknownTaskError,
+    attrs_restore,
+    attrs_snapshot,
+    mj_restore,
+    mj_snapshot,
+)
 
 PREFIX = "gym:"
 DEFAULT_MAX_STEPS = 1000
@@ -65,8 +73,6 @@ def _import_module_of(env_id: str) -> None:
     if ":" in env_id:
         import importlib
 
-        from varp_jax.envs.registry import UnknownTaskError
-
         module = env_id.split(":", 1)[0]
         try:
             importlib.import_module(module)
@@ -77,12 +83,10 @@ def _import_module_of(env_id: str) -> None:
 
 @functools.cache
 def check_gym_id(env_id: str) -> str:
-    """Raise :class:`~varp_jax.envs.registry.UnknownTaskError` unless ``env_id`` is a registered
+    """Raise :class:`~varp_jax.envs.base.UnknownTaskError` unless ``env_id`` is a registered
     gymnasium environment built on MuJoCo; returns ``env_id``. gymnasium's own environments are
     judged by their entry point, others are made once (per process) and looked at."""
     import gymnasium
-
-    from varp_jax.envs.registry import UnknownTaskError
 
     if not env_id:
         raise UnknownTaskError(f"empty gymnasium id in {PREFIX!r}. {_accepted()}")
@@ -112,8 +116,6 @@ def check_gym_id(env_id: str) -> str:
 
 
 def _mujoco_of(env: Any, env_id: str) -> tuple[mujoco.MjModel, mujoco.MjData]:
-    from varp_jax.envs.registry import UnknownTaskError
-
     u = env.unwrapped
     model, data = getattr(u, "model", None), getattr(u, "data", None)
     if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):

@@ -13,7 +13,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-from varp_jax.envs.base import Env
+from varp_jax.envs.base import Env, UnknownTaskError
 
 ALIASES: dict[str, str] = {
     "drawer-open": "drawer-open-v3",
@@ -25,10 +25,6 @@ ALIASES: dict[str, str] = {
 PAPER_TASKS = ("drawer-open", "soccer", "sweep-into", "walker", "cheetah")
 _CUSTOM: dict[str, Callable[..., Env] | str] = {}
 GYM_PREFIX = "gym:"
-
-
-class UnknownTaskError(ValueError):
-    """Raised for a task name that no registry knows; the message lists the known ones."""
 
 
 def register(name: str, constructor: Callable[..., Env] | str, *, overwrite: bool = False) -> None:
