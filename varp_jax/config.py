@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from varp_jax.choices import check_choices
+
 Method = Literal["varp", "rlvlmf", "vlm-score", "pebble", "surf", "sac"]
 LabellerName = Literal["auto", "scripted", "oracle", "stochastic", "mistake", "skip", "equal", "myopic",
                        "vlm"]
@@ -196,3 +198,6 @@ class RunConfig:
     (1,000 control steps one after another: 20 to 36 s per walker evaluation on an H200)."""
     progress: bool = True
     """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        check_choices(self, cli=True)  # a typo in a choice fails here, with the command line's message

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from varp_jax.choices import check_choices
 from varp_jax.labelling.base import NO_PREFERENCE, QueryPair
 from varp_jax.replay import scatter_rows
 from varp_jax.reward_model import PrefBatch, PrefTable, Segments, pad_size
@@ -409,6 +410,9 @@ class FeedbackConfig:
     """Query selection rule; B-Pref always uses ``uniform`` for the first session."""
     large_batch_factor: int = 10
     """Candidates drawn = ``large_batch_factor * n`` for disagreement/entropy (B-Pref ``large_batch``)."""
+
+    def __post_init__(self) -> None:
+        check_choices(self)
 
 
 def selection_scores(rule: Selection, probs: np.ndarray) -> np.ndarray:

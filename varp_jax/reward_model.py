@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from varp_jax.choices import check_choices
 from varp_jax.networks import MLP, concat
 
 AgentTerm = Literal["paper", "penalise", "relative"]
@@ -77,6 +78,9 @@ class RewardConfig:
     """SURF's settings (a :class:`varp_jax.surf.SurfConfig`): every reward step adds pseudo-labelled
     unlabelled pairs and crops every segment (:func:`train` then needs ``unlabelled``). ``None``:
     PEBBLE/VARP's training."""
+
+    def __post_init__(self) -> None:
+        check_choices(self)  # e.g. agent_term="relatve" fails here, not when training starts
 
 
 class PrefBatch(NamedTuple):
