@@ -110,6 +110,7 @@ def resolve(cfg: RunConfig) -> Resolved:
                         segment_kind=seg or "window",
                         selection="uniform" if cfg.selection == "auto" else cfg.selection)
     r_cfg = _with_surf(cfg, p, r_cfg, fb)
+    r_cfg = _with_surf(cfg, p, r_cfg, fb)
     backend = dict(utd=p.get("utd", 1.0), num_envs=p["num_envs"])
     if cfg.backend == "mjx":
         if task not in MJX_TASKS:
@@ -172,6 +173,26 @@ def _with_surf(cfg: RunConfig, p: dict[str, Any], r_cfg: rm.RewardConfig, fb: Fe
     return dataclasses.replace(r_cfg, early_stop_acc=1.0, surf=SurfConfig(**vals, segment_length=seg))
 
 
+SURF_FIELDS = ("threshold_u", "mu", "lambda_u", "inv_label_ratio", "crop_range", "dataaug_window")
+
+
+def _with_surf(cfg: RunConfig, p: dict[str, Any], r_cfg: rm.RewardConfig, fb: FeedbackConfig
+               ) -> rm.RewardConfig:
+    """``--method surf``: SURF's settings (flags over the preset) in the reward config, and no early
+    stop (SURF's training runs all its minibatches). Other methods refuse SURF's flags."""
+    from varp_jax.surf import SurfConfig
+
+    given = [f for f in SURF_FIELDS if getattr(cfg, f) is not None]
+    if cfg.method != "surf":
+        if given:
+            flags = ", ".join("--" + f.replace("_", "-") for f in given)
+            raise ValueError(f"{flags} set SURF's reward training: add --method surf")
+        return r_cfg
+    vals = {f: p[f] if getattr(cfg, f) is None else getattr(cfg, f) for f in SURF_FIELDS}
+    seg = None if fb.segment_kind == "episode" else fb.segment_length
+    return dataclasses.replace(r_cfg, early_stop_acc=1.0, surf=SurfConfig(**vals, segment_length=seg))
+
+
 def with_labeller(r: Resolved, labeller: Any) -> Resolved:
     """``r`` set up for a user's ``labeller`` object: its ``name`` and ``needs_images`` replace the
     resolved labeller name and image mode. Raises ``ValueError`` when it cannot be used."""
@@ -181,7 +202,7 @@ def with_labeller(r: Resolved, labeller: Any) -> Resolved:
         raise ValueError(f"a labeller needs `name`, `needs_images` and `label(pairs)`; got {labeller!r}")
     if r.run.method == "sac":
         raise ValueError("method 'sac' learns from the true reward and asks no labeller; pick a "
-                         "preference-based method (varp, rlvlmf, vlm-score, pebble)")
+                         "preference-based method (varp, rlvlmf, vlm-score, pebble, surf)")
     if labeller.needs_images not in (None, "sketch", "final"):
         raise ValueError(f"labeller.needs_images must be None, 'sketch' or 'final', got "
                          f"{labeller.needs_images!r}")
