@@ -110,7 +110,6 @@ def resolve(cfg: RunConfig) -> Resolved:
                         segment_kind=seg or "window",
                         selection="uniform" if cfg.selection == "auto" else cfg.selection)
     r_cfg = _with_surf(cfg, p, r_cfg, fb)
-    r_cfg = _with_surf(cfg, p, r_cfg, fb)
     backend = dict(utd=p.get("utd", 1.0), num_envs=p["num_envs"])
     if cfg.backend == "mjx":
         if task not in MJX_TASKS:
@@ -151,26 +150,6 @@ def resolve(cfg: RunConfig) -> Resolved:
                     checkpoint_every=pick(cfg.checkpoint_every, "checkpoint_every"), sac=sac_cfg,
                     reward=r_cfg, feedback=fb, reward_epochs=pick(cfg.reward_epochs, "reward_epochs"),
                     utd=utd, backend=cfg.backend, host_actor=host_actor)
-
-
-SURF_FIELDS = ("threshold_u", "mu", "lambda_u", "inv_label_ratio", "crop_range", "dataaug_window")
-
-
-def _with_surf(cfg: RunConfig, p: dict[str, Any], r_cfg: rm.RewardConfig, fb: FeedbackConfig
-               ) -> rm.RewardConfig:
-    """``--method surf``: SURF's settings (flags over the preset) in the reward config, and no early
-    stop (SURF's training runs all its minibatches). Other methods refuse SURF's flags."""
-    from varp_jax.surf import SurfConfig
-
-    given = [f for f in SURF_FIELDS if getattr(cfg, f) is not None]
-    if cfg.method != "surf":
-        if given:
-            flags = ", ".join("--" + f.replace("_", "-") for f in given)
-            raise ValueError(f"{flags} set SURF's reward training: add --method surf")
-        return r_cfg
-    vals = {f: p[f] if getattr(cfg, f) is None else getattr(cfg, f) for f in SURF_FIELDS}
-    seg = None if fb.segment_kind == "episode" else fb.segment_length
-    return dataclasses.replace(r_cfg, early_stop_acc=1.0, surf=SurfConfig(**vals, segment_length=seg))
 
 
 SURF_FIELDS = ("threshold_u", "mu", "lambda_u", "inv_label_ratio", "crop_range", "dataaug_window")
