@@ -39,8 +39,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -163,7 +164,8 @@ def member_loss(params: dict, prefs: rm.PrefBatch, policy: rm.Segments | None, u
 
 
 # ---------------------------------------------------------------------------------------- in train
-class Unlabelled(NamedTuple):
+@flax.struct.dataclass
+class Unlabelled:
     """A session's unlabelled pairs on the device: the table, how many are real, a per-member
     permutation of them ``[E, U]``, the reward step the session started at and its crop key."""
 
