@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from varp_jax import reward_model as rm
+from varp_jax import reward_objective  # where the objective looks step_rewards up
 from varp_jax.config import RunConfig
 
 FORMS = rm.AGENT_TERMS
@@ -46,7 +47,7 @@ BT = 0.626928
     ([[1.0, 1.0], [2.0, 2.0]], {"paper": -3.0, "penalise": 3.0, "relative": 0.0}),
 ])
 def test_each_form_by_hand(monkeypatch, policy, expect):
-    monkeypatch.setattr(rm, "step_rewards", lambda p, o, a: o[..., 0])
+    monkeypatch.setattr(reward_objective, "step_rewards", lambda p, o, a: o[..., 0])
     prefs, z, m = _hand_batch()
     pol = rm.Segments(jnp.array(policy)[..., None], z, m)
     for form in FORMS:
@@ -94,7 +95,7 @@ def test_a_constant_added_to_the_reward_moves_paper_and_penalise_by_lam_T_c_and_
 def test_gradient_signs_on_the_policy_rewards(monkeypatch):
     """d loss / d r on the policy's steps: paper < 0 (raise them), penalise > 0 (lower them), relative
     < 0 while the hinge is on and 0 once off; relative also lowers the preferred labelled rewards."""
-    monkeypatch.setattr(rm, "step_rewards", lambda p, o, a: o[..., 0])
+    monkeypatch.setattr(reward_objective, "step_rewards", lambda p, o, a: o[..., 0])
     prefs, z, m = _hand_batch()
 
     def grads(form, policy):

@@ -8,6 +8,7 @@ import pytest
 from jax.test_util import check_grads
 
 from varp_jax import reward_model as rm
+from varp_jax import reward_objective  # where the objective looks step_rewards up
 
 CFG = rm.RewardConfig(hidden=(16, 16), batch_size=8, epochs=3, agent_num_segments=4)
 D, A = 3, 2
@@ -35,7 +36,7 @@ def test_two_pair_bt_by_hand(monkeypatch):
     # Per-step reward = obs[..., 0]. Pair 1: R_a = 1, R_b = 3, y = 1 -> -log sigmoid(2) = 0.126928.
     # Pair 2: R_a = 2, R_b = 0, y = 0.5 -> 0.5*softplus(2) + 0.5*softplus(-2)
     #   = 0.5*2.126928 + 0.5*0.126928 = 1.126928. Mean = 0.626928.
-    monkeypatch.setattr(rm, "step_rewards", lambda p, o, a: o[..., 0])
+    monkeypatch.setattr(reward_objective, "step_rewards", lambda p, o, a: o[..., 0])
     obs_a = jnp.array([[[0.5], [0.5]], [[1.0], [1.0]]])
     obs_b = jnp.array([[[1.0], [2.0]], [[0.0], [0.0]]])
     z, m = jnp.zeros((2, 2, 1)), jnp.ones((2, 2))

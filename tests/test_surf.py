@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from varp_jax import reward_model as rm
-from varp_jax import surf
+from varp_jax import reward_objective, surf  # reward_objective: where step_rewards is looked up
 from varp_jax.preferences import SegmentPairs
 
 D, A = 3, 2
@@ -36,7 +36,7 @@ def test_loss_by_hand_kept_and_dropped(monkeypatch):
     = 0.0024757; (0.5, 0.5) -> P = 0.5, dropped; (2, -2) -> confidence 0.98201, dropped at 0.99 and
     kept at 0.95 (pseudo-label 0, CE softplus(-4) = 0.0181499); a padding pair (weight 0) is never
     counted. The unlabelled term averages over the 3 real pairs, dropped ones 0; lambda_u = 2."""
-    monkeypatch.setattr(rm, "step_rewards", lambda p, o, a, net=None: o[..., 0])
+    monkeypatch.setattr(reward_objective, "step_rewards", lambda p, o, a, net=None: o[..., 0])
     prefs = _const_pairs([0.5], [1.0], 4, label=[1.0])
     unl = _const_pairs([0.0, 0.25, 1.0, 0.0], [3.0, 0.25, -1.0, 5.0], 4, label=[1.0, 0.0, 1.0, 1.0],
                        weight=[1.0, 1.0, 1.0, 0.0])

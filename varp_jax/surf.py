@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from varp_jax import reward_model as rm
+from varp_jax import reward_objective as rm
 from varp_jax.metrics import true_labels
 
 
@@ -221,7 +221,7 @@ def core_view(pairs: Any, scfg: SurfConfig) -> Any:
     labeller judges: each window's centre ``segment_length`` steps (whole episodes unchanged)."""
     if scfg.segment_length is None:
         return pairs
-    from varp_jax.preferences import SegmentPairs
+    from varp_jax.queries import SegmentPairs
 
     t0 = scfg.segment_length
 
