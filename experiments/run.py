@@ -13,7 +13,6 @@ says what it tried and exits 1.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -35,7 +34,9 @@ def check(cfg: RunConfig):
 
 
 def split_seeds(cfg: RunConfig) -> list[RunConfig]:
-    """One config per run (:func:`varp_jax.train.group.expand`)."""
+    """One config per run: ``--seeds 0,1,2`` -> a run per seed (``<out>/s<seed>`` or the default
+    names); a run group (``--lams``, ``--agent-terms``, ``--run-names``) -> each variant crossed with
+    each seed, in ``<out>/<name>/s<seed>`` (:func:`varp_jax.train.group.expand`)."""
     from varp_jax.train.group import GroupError, expand
 
     try:
@@ -70,9 +71,14 @@ def main(cfg: RunConfig) -> dict | list[dict]:
         who = "none (SAC on the true reward)"
     else:
         who = f"scripted teacher '{r.labeller}' (ground-truth preferences, no API calls)"
-    seeds = ",".join(str(c.seed) for c in cfgs)
-    term = f" ({r.reward.agent_term} agent term)" if r.lam > 0 else ""
-    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {r.lam}{term}, {r.steps:,} steps, seed {seeds}")
+    seeds = ",".join(dict.fromkeys(str(c.seed) for c in cfgs))
+    lams = []
+    for q in rs:
+        term = f" ({q.reward.agent_term} agent term)" if q.lam > 0 else ""
+        if f"{q.lam}{term}" not in lams:
+            lams.append(f"{q.lam}{term}")
+    print(f"varp-jax: task {r.task}, method {cfg.method}, lam {', '.join(lams)}, {r.steps:,} steps, "
+          f"seed {seeds}" + (f" ({len(rs)} runs in one process)" if len(lams) > 1 else ""))
     print(f"labeller: {who}")
     if r.labeller != "vlm" and cfg.method in ("varp", "rlvlmf", "vlm-score"):
         print(f"  (to query a VLM: set {cfg.api_key_env} and pass --labeller vlm "
