@@ -12,7 +12,8 @@ GPU machine. Each K is measured once, right after one run alone of the same sett
 processes (their compilation included; the persistent compilation cache is off). Each measurement
 is written to ``<out>/group-<name>-k<K>.json`` with ``runs``, ``steps``, ``wall_s`` (the group's
 process), ``wall_s_one`` (the lone run's), ``loop_s`` / ``loop_s_one`` (the training loops', from
-summary.json), ``ratio`` (wall_s / wall_s_one), ``backend``, ``hardware``, ``commit`` and ``date``.
+summary.json), ``ratio`` (wall_s / wall_s_one), ``stages_s`` / ``stages_s_one`` (the loops' stage
+timers: act, env, store, sac, feedback, eval, checkpoint), ``backend``, ``hardware``, ``commit`` and ``date``.
 Times are measured, never judged.
 """
 
@@ -46,8 +47,9 @@ def group_args(k: int) -> list[str]:
             "--agent-terms", ",".join(x[2] for x in v), "--run-names", ",".join(x[0] for x in v)]
 
 
-def timed(argv: list[str], out: Path) -> tuple[float, float]:
-    """Wall seconds of one ``experiments.run`` process and its longest loop ``wall_s`` (summary.json)."""
+def timed(argv: list[str], out: Path) -> tuple[float, float, dict[str, float]]:
+    """Wall seconds of one ``experiments.run`` process, its longest loop ``wall_s`` (summary.json) and
+    the loop's stage timers (``time_*``: the runs of one process share them, so any run's)."""
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "experiments.run", *argv, "--out", str(out)], cwd=REPO,
                        capture_output=True, text=True)
@@ -55,8 +57,11 @@ def timed(argv: list[str], out: Path) -> tuple[float, float]:
     if r.returncode != 0:
         tail = f"{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
         raise SystemExit(f"error: experiments.run failed ({r.returncode}):\n{tail}")
-    loops = [json.loads(p.read_text()).get("wall_s", float("nan")) for p in out.rglob("summary.json")]
-    return wall, max(loops, default=float("nan"))
+    sums = [json.loads(p.read_text()) for p in sorted(out.rglob("summary.json"))]
+    loops = [x.get("wall_s", float("nan")) for x in sums]
+    stages = {k.removeprefix("time_"): round(float(v), 2) for k, v in (sums[0] if sums else {}).items()
+              if k.startswith("time_")}
+    return wall, max(loops, default=float("nan")), stages
 
 
 def commit() -> str:
@@ -98,11 +103,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         gargs = group_args(k)
         with tempfile.TemporaryDirectory(prefix="bench_group_") as tmp:
             one = Path(tmp) / "one"
-            wall_one, loop_one = timed([*base, "--lam", "0.01", "--agent-term", "relative"], one)
+            wall_one, loop_one, st_one = timed([*base, "--lam", "0.01", "--agent-term", "relative"], one)
             shutil.rmtree(one)
-            wall_k, loop_k = timed([*base, *gargs], Path(tmp) / "group")
+            wall_k, loop_k, st_k = timed([*base, *gargs], Path(tmp) / "group")
         row = dict(name=name, runs=k, steps=steps, wall_s=round(wall_k, 2), wall_s_one=round(wall_one, 2),
                    loop_s=round(loop_k, 2), loop_s_one=round(loop_one, 2), ratio=round(wall_k / wall_one, 3),
+                   stages_s=st_k, stages_s_one=st_one,
                    backend=a.backend, size="full" if a.full else "quick", task=a.task, group=gargs,
                    hardware=dict(hw, card=hw.get("jax_device_kind")), commit=commit(),
                    date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
