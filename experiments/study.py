@@ -193,19 +193,7 @@ def launches(paths: Paths, cell: Cell, states: Sequence[SeedState], *, small: bo
     refuses seeds resumed at different steps, so a cell whose seeds stopped at different steps (e.g.
     MJX, which runs them one after another) gets one process per step, run one after another.
     ``--resume`` is passed when one of the process's seed directories already holds a run."""
-    groups: dict[int, list[SeedState]] = {}
-    for st in states:
-        if st.state in ("new", "resume"):
-            groups.setdefault(st.step, []).append(st)
-    out = []
-    for step in sorted(groups, reverse=True):  # the furthest first: its seeds finish soonest
-        g = groups[step]
-        seeds = tuple(st.seed for st in g)
-        resume = any(st.state == "resume" for st in g)
-        cfg = cell_config(cell, seeds=seeds, out=str(paths.cell_run(cell.name)), small=small, resume=resume)
-        argv = [sys.executable, "-m", "experiments.run", *cli_args(cfg, cell.fields)]
-        out.append(Launch(seeds, resume, step, argv))
-    return out
+    return group_launches(paths, [cell], {cell.name: states}, small=small)
 
 
 def group_cells(cells: Sequence[Cell]) -> list[list[Cell]]:
@@ -258,10 +246,8 @@ def group_launches(paths: Paths, cells: Sequence[Cell], states: dict[str, Sequen
     """The processes that train the missing seeds of a group of cells (:func:`group_cells`). The
     runs of one process must resume at one step, and a process trains every seed of its cells (a
     product), so the seeds are split by checkpoint step (furthest first) and, within a step, the cells
-    that miss the same seeds share a process. A group of one cell is :func:`launches`."""
-    if len(cells) == 1:
-        alone = launches(paths, cells[0], states[cells[0].name], small=small)
-        return [dataclasses.replace(la, cells=(cells[0],)) for la in alone]
+    that miss the same seeds share a process; a cell alone in its process runs with its own fields
+    into its own folder (``--seeds``), as :func:`launches` gives it."""
     by_step: dict[int, dict[str, list[SeedState]]] = {}
     for c in cells:
         for st in states[c.name]:
