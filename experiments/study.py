@@ -285,10 +285,12 @@ def git_info(cwd: str | Path = ".") -> dict[str, Any]:
             return None
         return r.stdout.strip() if r.returncode == 0 else None
 
+    # VARP_JAX_COMMIT wins: a copy of the tree without its own .git (`git archive` unpacked inside
+    # another checkout) would otherwise be credited to the enclosing checkout's commit.
+    if os.environ.get("VARP_JAX_COMMIT"):
+        return {"commit": os.environ["VARP_JAX_COMMIT"], "dirty": None, "commit_from": "VARP_JAX_COMMIT"}
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no")
-    if commit is None and os.environ.get("VARP_JAX_COMMIT"):  # a copy of the tree without .git
-        return {"commit": os.environ["VARP_JAX_COMMIT"], "dirty": None, "commit_from": "VARP_JAX_COMMIT"}
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 

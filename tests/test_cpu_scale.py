@@ -89,19 +89,20 @@ def test_studies_doc_states_the_cpu_scale() -> None:
     assert f"up to {CPU['reward_epochs']} reward epochs per session" in section
 
 
-def test_committed_cpu_report_regenerates(tmp_path: Path) -> None:
-    """docs/results/cpu/report.md is what ``experiments.study report results/cpu`` makes of the committed
-    result files (the same tables and verdicts; the figures are not compared byte for byte)."""
+@pytest.mark.parametrize("name", ["cpu", "locomotion"])
+def test_committed_report_regenerates(name: str, tmp_path: Path) -> None:
+    """docs/results/<study>/report.md is what ``experiments.study report results/<study>`` makes of the
+    committed result files (the same tables and verdicts; the figures are not compared byte for byte)."""
     from experiments import study_report as rep
 
-    committed = ROOT / "docs" / "results" / "cpu" / "report.md"
-    if not (ROOT / "results" / "cpu").is_dir() or not committed.is_file():
-        pytest.skip("no CPU study results in this checkout")
-    study = load_study(ROOT / "studies" / "cpu.toml")
-    md = rep.write_report(study, ROOT / "results" / "cpu", tmp_path).read_text()
-    strip = lambda t: t.replace("--out " + str(tmp_path), "--out docs/results/cpu")
+    committed = ROOT / "docs" / "results" / name / "report.md"
+    if not (ROOT / "results" / name).is_dir() or not committed.is_file():
+        pytest.skip(f"no {name} study results in this checkout")
+    study = load_study(ROOT / "studies" / f"{name}.toml")
+    md = rep.write_report(study, ROOT / "results" / name, tmp_path).read_text()
+    strip = lambda t: t.replace("--out " + str(tmp_path), f"--out docs/results/{name}")
     body = lambda t: [ln for ln in strip(t).splitlines() if not ln.startswith("Made by")]
     assert body(md) == body(committed.read_text())
-    finished = [p.parent.parent.name for p in (ROOT / "results" / "cpu").glob("*/seed*/summary.json")]
+    finished = [p.parent.parent.name for p in (ROOT / "results" / name).glob("*/seed*/summary.json")]
     for cell in set(finished):
         assert f"| `{cell}` | not run" not in md

@@ -363,3 +363,12 @@ def test_ray_dispatch(tmp_path: Path) -> None:
     assert rc == 0, "\n".join(lines)
     conf = json.loads((tmp_path / "results/ci_small/cheetah-sac/seed0/config.json").read_text())
     assert conf["study"]["status"] == "done" and conf["study"]["processes"][0]["via"] == "ray"
+
+
+def test_git_info_prefers_the_named_commit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # a `git archive` copy unpacked inside another checkout: git would answer for the enclosing one
+    monkeypatch.delenv("VARP_JAX_COMMIT", raising=False)
+    assert st.git_info(ROOT)["commit"] == subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    monkeypatch.setenv("VARP_JAX_COMMIT", "abc1234")
+    assert st.git_info(ROOT) == {"commit": "abc1234", "dirty": None, "commit_from": "VARP_JAX_COMMIT"}
