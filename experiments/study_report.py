@@ -340,7 +340,7 @@ def plot_task(task: str, cells: Sequence[CellResult], source: str, column: str, 
         return None
     ax.set_xlabel("environment steps")
     ax.set_ylabel(ylabel)
-    ax.set_title(f"{task}: {ylabel} (mean over seeds, 95% bootstrap band)")
+    ax.set_title(f"{task}: {ylabel.split(' (')[0]} (mean over seeds, 95% bootstrap band)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     return _save(plt, fig, path)
