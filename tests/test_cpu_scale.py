@@ -66,7 +66,7 @@ def test_cpu_study_file() -> None:
             assert r.run.eval_episodes == 5 and r.eval_every == 10_000
             kinds.add((c.fields["method"], r.reward.agent_term if r.lam else None, r.lam))
         assert kinds == {("sac", None, 0.0), ("pebble", None, 0.0), ("pebble", "relative", 0.01),
-                         ("pebble", "paper", 0.001)}
+                         ("pebble", "paper", 0.001), ("surf", None, 0.0)}
     names = {c.name for c in study.cells}
     for claim in study.claims:
         assert {claim.treatment, claim.baseline, claim.cell} - {None} <= names
