@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import varp_jax
+from varp_jax import reward_model as rm
 from varp_jax.config import RunConfig
 from varp_jax.train.group import GroupError, differences, expand, variants
 
@@ -142,7 +143,8 @@ def _rows(run: Path, name: str) -> list[dict]:
 
 def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     """The relative-form run of a group (beside a PEBBLE run, two seeds each) against the same run
-    alone; the group is interrupted at step 600 (every run checkpoints) and resumed. The same labels
+    alone; the group is interrupted at step 600 (every run checkpoints) and resumed. The group's
+    reward models train in one vmapped call per session (``reward_model.train_runs``). The same labels
     and schedule, and the same rows to a tolerance a little wider than the seeds test's: the group's
     SAC update is the vmapped one, whose float differences grow over the run's updates."""
     from experiments.run import main
@@ -162,8 +164,12 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
         real_stop(learners, stop)
 
     monkeypatch.setattr(loop, "stop_if_asked", stop_at_600)
+    shared = []  # the group's sessions: the 4 runs' reward models in one vmapped call each
+    real_many = rm._train_many
+    monkeypatch.setattr(rm, "_train_many", lambda *a, **k: shared.append(len(a[2])) or real_many(*a, **k))
     with pytest.raises(RunInterrupted):
         main(RunConfig(**group))
+    assert shared and set(shared) == {4}, shared
     monkeypatch.setattr(loop, "stop_if_asked", real_stop)
     for name in ("peb", "rel"):
         for s in (0, 1):
@@ -191,27 +197,3 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     assert gap(peb) > 3 * gap(g), (gap(peb), gap(g))
     # and seed 1 of the relative run is not seed 0's
     assert _rows(grp / "rel" / "s1", "metrics.jsonl")[-1]["episode_return"] != g[-1]["episode_return"]
-
-
-@pytest.mark.slow
-def test_an_mjx_group_trains_each_run_with_its_own_reward_objective(tmp_path):
-    """On the MJX backend a group is the vmapped program of ``--seeds``: PEBBLE and the relative form
-    of one seed run together (4 cheetahs each, 6,000 steps), each with its own config and reward model;
-    the same labels (the same episodes until their policies part), a different reward objective.
-    Slow (the vmapped MJX loop compiles for minutes on a 2-core CPU): ``bash scripts/test.sh -m slow``."""
-    from experiments.run import main
-
-    out = tmp_path / "mjx"
-    main(RunConfig(task="cheetah", method="pebble", labeller="scripted", backend="mjx", small=True,
-                   steps=6000, num_envs=4, num_interact=1000, log_every=2000, eval_episodes=2,
-                   progress=False, compile_cache="", lams="0,0.01", agent_terms="paper,relative",
-                   out=str(out)))
-    names = ("lam0-paper", "lam0.01-relative")
-    confs = {n: json.loads((out / n / "s0" / "config.json").read_text()) for n in names}
-    rel = confs["lam0.01-relative"]
-    assert rel["reward"]["agent_term"] == "relative" and rel["lam"] == 0.01
-    assert confs["lam0-paper"]["lam"] == 0.0
-    a, b = (_rows(out / n / "s0", "metrics.jsonl") for n in names)
-    assert [r["step"] for r in a] == [r["step"] for r in b]
-    assert a[-1]["labels_used"] == b[-1]["labels_used"] > 0
-    assert [r.get("loss") for r in a] != [r.get("loss") for r in b]

@@ -200,10 +200,12 @@ def record_sessions(mp: pytest.MonkeyPatch) -> dict:
     """Spy on MJX trainers (per run directory): the call-end step each stored episode arrived at and
     its length, and each feedback session's step and its new pairs' episode ids."""
     log: dict = {}
-    real_pull, real_fb = mjx_loop.MJXTrainer._pull_episodes, mjx_loop.MJXTrainer.feedback_session
+    real_pull, real_in = mjx_loop.MJXTrainer._pull_episodes, mjx_loop.MJXTrainer.session_inputs
 
-    def mine(t) -> dict:
-        return log.setdefault(t.out.name, {"arrived": {}, "length": {}, "sessions": []})
+    def mine(t) -> dict:  # by run directory name ("s0"), and by "<variant>/s0" for a group's runs
+        d = log.setdefault(f"{t.out.parent.name}/{t.out.name}", {"arrived": {}, "length": {}, "sessions": []})
+        log.setdefault(t.out.name, d)  # a group's runs share a short name: the first run keeps it
+        return d
 
     def pull(self) -> None:
         n0 = self.store.first_id + len(self.store)
@@ -212,16 +214,17 @@ def record_sessions(mp: pytest.MonkeyPatch) -> dict:
             mine(self)["arrived"][e] = self.step
             mine(self)["length"][e] = len(self.store.get(e).true_rewards)
 
-    def feedback(self) -> None:
+    def inputs(self):  # a session's first half (alone and in a group): the pairs it labels
         before = len(self.prefs)
-        real_fb(self)
+        out = real_in(self)
         keys, pairs = self.prefs._keys, self.prefs.pairs
         eps = [(keys[pairs["seg_a"][i]][0], keys[pairs["seg_b"][i]][0])
                for i in range(before, len(self.prefs))]
         mine(self)["sessions"].append((self.step, eps))
+        return out
 
     mp.setattr(mjx_loop.MJXTrainer, "_pull_episodes", pull)
-    mp.setattr(mjx_loop.MJXTrainer, "feedback_session", feedback)
+    mp.setattr(mjx_loop.MJXTrainer, "session_inputs", inputs)
     return log
 
 
@@ -313,8 +316,11 @@ def _final(o: Path, step: int) -> tuple[dict, list]:
 HOST_KEYS = ("store", "prefs", "schedule", "rng", "episodes", "step", "episodes_seen")
 
 
+_REAL_STOP = cpu_loop.stop_if_asked
+
+
 def _stop_at(monkeypatch, step: int) -> None:
-    real_stop = cpu_loop.stop_if_asked
+    real_stop = _REAL_STOP
 
     def stop(learners: list, s) -> None:
         if learners[0].step >= step and s.signame is None:
@@ -510,6 +516,47 @@ def test_mjx_seeds_vmapped(mjx_run, tmp_path, monkeypatch):
     before = {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")}
     run_cli.main(_cfg(out, seeds="0,1", resume=True))
     assert {s: (out / s / "metrics.jsonl").read_text() for s in ("s0", "s1")} == before
+
+
+@pytest.mark.slow
+def test_mjx_group_run_equals_the_run_alone(mjx_run, tmp_path, monkeypatch):
+    """A run group on the MJX backend (``--lams 0.01,0.01 --agent-terms paper,relative``: two runs of
+    seed 0, one vmapped device program, their reward models trained in one vmapped call per session),
+    interrupted at step 3000 and resumed. The paper-form run logs the lone run's rows (the lone run
+    is this fixture's ``--method varp`` run: lam 0.01, the paper form): the same steps, episodes,
+    queries and labels, the same sessions pairing the same episodes, evaluations at the same steps
+    (losses and returns are not compared, as in ``test_mjx_seeds_vmapped``). The relative-form run is
+    its own run: its config says so and its reward losses differ. Slow (two MJX programs compile for
+    minutes on a 2-core CPU): ``bash scripts/test.sh -m slow``."""
+    from varp_jax import reward_model as rm
+    from varp_jax.run_io import RunInterrupted
+
+    out = tmp_path / "group"
+    group = dict(lams="0.01,0.01", agent_terms="paper,relative", run_names="paper,relative")
+    shared = []
+    real_many = rm._train_many
+    monkeypatch.setattr(rm, "_train_many", lambda *a, **k: shared.append(len(a[2])) or real_many(*a, **k))
+    _stop_at(monkeypatch, 3000)
+    with pytest.raises(RunInterrupted):
+        run_cli.main(_cfg(out, **group))
+    monkeypatch.setattr(cpu_loop, "stop_if_asked", _REAL_STOP)
+    for name in ("paper", "relative"):
+        assert (out / name / "s0" / "checkpoints" / "step_000003000").exists(), name
+    with pytest.MonkeyPatch.context() as mp:
+        log = record_sessions(mp)
+        run_cli.main(_cfg(out, resume=True, **group))
+    assert shared and set(shared) == {2}, shared
+    paper, rel = out / "paper" / "s0", out / "relative" / "s0"
+    for name in ("eval", "metrics"):
+        got, want = _rows(paper, name), _rows(mjx_run[0], name)
+        assert [{k: r[k] for k in STRUCTURE if k in r} for r in got] == \
+            [{k: r[k] for k in STRUCTURE if k in r} for r in want], name
+    assert log["paper/s0"]["sessions"] == [x for x in mjx_run[3]["sessions"] if x[0] > 3000]
+    conf = json.loads((rel / "config.json").read_text())
+    assert conf["reward"]["agent_term"] == "relative" and conf["lam"] == 0.01
+    a, b = _rows(paper, "metrics"), _rows(rel, "metrics")
+    assert [r["labels_used"] for r in a] == [r["labels_used"] for r in b] and a[-1]["labels_used"] > 0
+    assert [r.get("loss") for r in a] != [r.get("loss") for r in b]
 
 
 def test_vmapped_chunk_equals_the_lone_program(tmp_path):

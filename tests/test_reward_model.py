@@ -1,5 +1,7 @@
 """Tests for the VARP/PEBBLE reward model (tiny nets)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -250,3 +252,40 @@ def test_init_is_jitted_with_the_op_by_op_parameters():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     kernel = next(x for x in jax.tree.leaves(got.params) if x.ndim == 3)  # [members, in, out]
     assert kernel.shape[0] == 3 and not np.array_equal(np.asarray(kernel[0]), np.asarray(kernel[1]))
+
+
+def test_train_runs_vmapped_equals_run_by_run():
+    """A run group's session in one vmapped call (`train_runs`): three runs with their own pairs, keys,
+    lam and form (paper, relative, none) give what each gives trained alone, to float rounding; each
+    run's early stop is its own (the learnable run stops first, the others at their own epochs)."""
+    rng = np.random.default_rng(11)
+    base = rm.RewardConfig(hidden=(16, 16), batch_size=8, epochs=25, agent_num_segments=4, lr=3e-3,
+                           early_stop_acc=0.9)
+    cfgs = [dataclasses.replace(base, lam=0.05, agent_term="paper"),
+            dataclasses.replace(base, lam=0.05, agent_term="relative"), base]
+    sessions = []
+    for i, c in enumerate(cfgs):
+        b = _batch(rng, n=32, t=5)
+        if i == 0:  # learnable labels: this run stops early
+            b = b._replace(label=(b.obs_b[..., 0].sum(-1) > b.obs_a[..., 0].sum(-1)).astype(np.float32))
+        pol = None if c.lam == 0 else rm.Segments(*_batch(rng, n=6, t=5)[:3])
+        sessions.append(rm.RunSession(rm.init(jax.random.key(i), D, A, c), rm.as_table(b), 24, pol,
+                                      jax.random.key(100 + i), c))
+    assert rm.why_not_shared(sessions) is None
+    together = rm.train_runs(sessions)
+    alone = [rm.train(s.state, s.prefs, s.policy, s.key, s.cfg, n_valid=s.n_valid) for s in sessions]
+    for (st_g, inf_g), (st_a, inf_a) in zip(together, alone, strict=True):
+        assert int(inf_g["epochs"]) == int(inf_a["epochs"]) and int(st_g.step) == int(st_a.step)
+        np.testing.assert_allclose(float(inf_g["loss"]), float(inf_a["loss"]), rtol=1e-4)
+        for x, y in zip(jax.tree_util.tree_leaves(st_g.params), jax.tree_util.tree_leaves(st_a.params),
+                        strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+    epochs = [int(inf["epochs"]) for _, inf in alone]
+    assert epochs[0] < min(epochs[1:]) and len(set(epochs)) == 3, epochs  # measured: 10, 25, 20
+    # the agent term mattered: the relative run trained with lam 0 would end elsewhere
+    off = rm.train(sessions[1].state, sessions[1].prefs, None, sessions[1].key, base, n_valid=24)[0]
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(off.params)[0]),
+                           np.asarray(jax.tree_util.tree_leaves(together[1][0].params)[0]), atol=1e-4)
+    other = sessions[:2] + [dataclasses.replace(sessions[2], cfg=dataclasses.replace(base, batch_size=4))]
+    assert rm.why_not_shared(other) == "reward configs differ in more than lam and the agent term"
+    assert rm.why_not_shared(sessions[:1]) == "one run"

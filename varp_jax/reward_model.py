@@ -13,6 +13,7 @@ of the preferred segment (0 = a, 1 = b, 0.5 = equal) and the BCE target for ``si
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any
 
@@ -46,9 +47,9 @@ from varp_jax.reward_objective import (
 from varp_jax.reward_objective import _net_from_params as _net_from_params  # for tests of the network
 
 __all__ = ["AGENT_TERMS", "AgentTerm", "PrefBatch", "PrefTable", "REPORT_WINDOW", "RewardConfig",
-           "RewardState", "Segments", "accuracy", "agent_term_value", "as_table", "bf16_net",
+           "RewardState", "RunSession", "Segments", "accuracy", "agent_term_value", "as_table", "bf16_net",
            "init", "loss_terms", "make_net", "member_predict", "pad_size", "predict", "pref_probs",
-           "segment_returns", "step_rewards", "train", "update", "varp_loss"]
+           "segment_returns", "step_rewards", "train", "train_runs", "update", "varp_loss", "why_not_shared"]
 
 
 def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
@@ -69,17 +70,20 @@ def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> Rewar
 
 
 def _step(state: RewardState, prefs_e: PrefBatch, pol_e: Segments | None, cfg: RewardConfig,
-          unl: Any = None) -> tuple[RewardState, dict]:
+          unl: Any = None, mix: Mix | None = None) -> tuple[RewardState, dict]:
     """One Adam step of all members; ``prefs_e``/``pol_e`` leaves carry a leading member axis ``E``.
-    With ``cfg.surf``: SURF's objective, its unlabelled minibatch cut from ``unl`` (:mod:`varp_jax.surf`)."""
-    args = (state.params, prefs_e, pol_e, cfg.lam, cfg.normalise_by_length)
+    With ``cfg.surf``: SURF's objective, its unlabelled minibatch cut from ``unl`` (:mod:`varp_jax.surf`).
+    ``mix = (lam, form weights)``: traced values instead of ``cfg.lam`` and ``cfg.agent_term``
+    (:func:`train_runs`)."""
+    lam, form = (cfg.lam, cfg.agent_term) if mix is None else mix
+    args = (state.params, prefs_e, pol_e, lam, cfg.normalise_by_length)
     in_axes = (0, 0, None if pol_e is None else 0, None, None)
     if cfg.surf is None:
-        grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net, form=cfg.agent_term), has_aux=True)
+        grad_fn = jax.value_and_grad(partial(loss_terms, net=cfg.net, form=form), has_aux=True)
     else:
         from varp_jax import surf
 
-        fn = partial(surf.member_loss, net=cfg.net, form=cfg.agent_term, scfg=cfg.surf)
+        fn = partial(surf.member_loss, net=cfg.net, form=form, scfg=cfg.surf)
         grad_fn = jax.value_and_grad(lambda p, pr, po, lam, nm, u, k: fn(p, pr, po, u, k, lam, nm),
                                      has_aux=True)
         args, in_axes = args + surf.step_inputs(state, unl, cfg), in_axes + (0, 0)
@@ -107,12 +111,16 @@ def update(state: RewardState, pref_batch: PrefBatch, policy_batch: Segments | N
     return _step(state, prefs_e, pol_e, cfg)
 
 
+Mix = tuple[jax.Array, jax.Array]
+"""``(lam, form weights over AGENT_TERMS)`` of one run, traced (:func:`train_runs`)."""
+
 REPORT_WINDOW = 10
 """Minibatches whose accuracy and loss a fixed-budget session reports (when no stop window is set)."""
 
 
 def _train_budget(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
-                  key: jax.Array, cfg: RewardConfig, unl: Any = None) -> tuple[RewardState, dict]:
+                  key: jax.Array, cfg: RewardConfig, unl: Any = None, mix: Mix | None = None
+                  ) -> tuple[RewardState, dict]:
     """``cfg.session_minibatches`` steps (fewer with ``cfg.session_stop_window``): step ``j`` gives
     member ``i`` the pairs at positions ``j * bs .. j * bs + bs - 1`` (mod ``n_valid``) of its own
     permutation of the labelled pairs, so every pair is seen once per pass and passes follow each
@@ -133,7 +141,7 @@ def _train_budget(state: RewardState, prefs: PrefTable, n_valid: jax.Array, poli
         prefs_e = prefs.pairs(perm[:, pos])
         prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None])
         pol_e = None if policy is None else jax.tree.map(lambda x: x[pol_idx[j]], policy)
-        state, mt = _step(state, prefs_e, pol_e, cfg, unl)
+        state, mt = _step(state, prefs_e, pol_e, cfg, unl, mix)
         row = jnp.stack([jnp.sum(mt["correct"]), jnp.sum(mt["n_hard"]), jnp.sum(mt["loss"]) / e])
         return state, j + 1, ring.at[j % win].set(row.astype(jnp.float32)), su + mt["surf"]
 
@@ -164,17 +172,16 @@ def _surf_summary(cfg: RewardConfig, sums: jax.Array) -> dict:
     return surf.summary(sums)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
-           key: jax.Array, cfg: RewardConfig, epochs: jax.Array, unl_table: PrefTable | None = None,
-           n_unl: jax.Array | None = None) -> tuple[RewardState, dict]:
+def _train_core(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
+                key: jax.Array, cfg: RewardConfig, epochs: jax.Array, unl_table: PrefTable | None = None,
+                n_unl: jax.Array | None = None, mix: Mix | None = None) -> tuple[RewardState, dict]:
     unl = None
     if cfg.surf is not None:  # the session's unlabelled pairs; PEBBLE's key stream is left as it was
         from varp_jax import surf
 
         unl = surf.prepare(unl_table, n_unl, jax.random.fold_in(key, 52), cfg, state.step)
     if cfg.session_minibatches is not None:
-        return _train_budget(state, prefs, n_valid, policy, key, cfg, unl)
+        return _train_budget(state, prefs, n_valid, policy, key, cfg, unl, mix)
     n_pad = prefs.label.shape[0]
     e, bs = cfg.ensemble_size, min(cfg.batch_size, n_pad)
     nb_max = -(-n_pad // bs)
@@ -202,7 +209,7 @@ def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Seg
             pol_e = None if policy is None else jax.tree.map(lambda x: x[pi], policy)
 
             def do(s):
-                s2, mt = _step(s, prefs_e, pol_e, cfg, unl)
+                s2, mt = _step(s, prefs_e, pol_e, cfg, unl, mix)
                 return s2, (mt["correct"], mt["n_hard"], mt["loss"], mt["surf"])
 
             def skip(s):
@@ -223,6 +230,9 @@ def _train(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Seg
     carry = (state, key, jnp.zeros((), jnp.int32), zero, zero, jnp.zeros(4, jnp.float32))
     state, _, ep, acc, loss, su = jax.lax.while_loop(cond, epoch, carry)
     return state, {"epochs": ep, "train_acc": acc, "loss": loss, **_surf_summary(cfg, su)}
+
+
+_train = jax.jit(_train_core, static_argnames=("cfg",))
 
 
 def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_segments: Segments | None,
@@ -285,3 +295,95 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
                   unl_table, n_unl)
 
 
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSession:
+    """One run's share of a run group's feedback session: what :func:`train` takes for that run."""
+    state: RewardState
+    prefs: PrefTable
+    n_valid: int
+    policy: Segments | None
+    key: jax.Array
+    cfg: RewardConfig
+    unlabelled: tuple[PrefTable, int] | None = None
+
+
+def _shapes(tree: Any) -> Any:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, [(np.shape(x), str(getattr(x, "dtype", np.asarray(x).dtype))) for x in leaves]
+
+
+def why_not_shared(sessions: list[RunSession]) -> str | None:
+    """Why these runs' sessions cannot train in one vmapped call (None: they can). They must differ
+    only in ``lam`` and the agent term's form, and their arrays must have the same shapes (the same
+    number of padded labelled pairs, policy segments, unlabelled pairs)."""
+    if len(sessions) < 2:
+        return "one run"
+    base = lambda c: dataclasses.replace(c, lam=0.0, agent_term="paper")
+    if len({base(s.cfg) for s in sessions}) > 1:
+        return "reward configs differ in more than lam and the agent term"
+    if any(s.n_valid < 1 for s in sessions):
+        return "a run has no labelled pairs"
+    first = sessions[0]
+    if any(_shapes((s.state, s.prefs)) != _shapes((first.state, first.prefs)) for s in sessions):
+        return "the runs' reward states or labelled pairs differ in shape"
+    pols = [s.policy for s in sessions if s.policy is not None]
+    if pols and any(_shapes(p) != _shapes(pols[0]) for p in pols):
+        return "the runs' policy segments differ in shape"
+    if len({s.unlabelled is None for s in sessions}) > 1 or (
+            first.unlabelled is not None
+            and any(_shapes(s.unlabelled[0]) != _shapes(first.unlabelled[0]) for s in sessions)):
+        return "the runs' unlabelled pairs differ"
+    devices = {d for s in sessions for x in jax.tree_util.tree_leaves(s.state.params)
+               if isinstance(x, jax.Array) for d in x.devices()}
+    if len(devices) > 1:
+        return "the runs' reward models live on different devices"
+    return None
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _train_many(states: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
+                keys: jax.Array, cfg: RewardConfig, epochs: jax.Array, unl_table: PrefTable | None,
+                n_unl: jax.Array | None, lam: jax.Array, form_w: jax.Array) -> tuple[RewardState, dict]:
+    def one(st, pr, nv, po, k, ut, nu, lm, w):
+        return _train_core(st, pr, nv, po, k, cfg, epochs, ut, nu, (lm, w))
+
+    return jax.vmap(one)(states, prefs, n_valid, policy, keys, unl_table, n_unl, lam, form_w)
+
+
+def train_runs(sessions: list[RunSession], epochs: int | None = None) -> list[tuple[RewardState, dict]]:
+    """The feedback sessions of a run group's runs (each as :func:`train` with ``n_valid`` would train
+    it) in ONE device call: :func:`train`'s program vmapped over a leading run axis, each run with its
+    own labelled pairs, policy segments, key, ``lam`` and agent-term form (traced: the form as one-hot
+    weights over :data:`AGENT_TERMS`, see :func:`agent_term_value`). Each run's early stop is its own:
+    under ``vmap`` the epoch loop runs until every run has stopped, and a run that stopped keeps its
+    state. A run without an agent term (``policy=None``) gets another run's policy segments at lam 0,
+    which adds exactly nothing to its loss. Runs that cannot share a call (:func:`why_not_shared`)
+    train one after another, as :func:`train`. The results agree with run-by-run training to float
+    rounding (the vmapped matrix products round differently in the last bits)."""
+    if why_not_shared(sessions) is not None:
+        return [train(s.state, s.prefs, s.policy, s.key, s.cfg, epochs=epochs, n_valid=s.n_valid,
+                      unlabelled=s.unlabelled) for s in sessions]
+    cfg = sessions[0].cfg
+    if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
+        raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)
+    given = next((s.policy for s in sessions if s.policy is not None), None)
+    policy = None if given is None else stack([Segments(*(jnp.asarray(x) for x in
+                                                         (given if s.policy is None else s.policy)))
+                                               for s in sessions])
+    lam = jnp.asarray([s.cfg.lam if s.policy is not None else 0.0 for s in sessions], jnp.float32)
+    form_w = jnp.asarray([[float(s.cfg.agent_term == f) for f in AGENT_TERMS] for s in sessions], jnp.float32)
+    unl_table = n_unl = None
+    if sessions[0].unlabelled is not None:
+        unl_table = stack([s.unlabelled[0] for s in sessions])
+        n_unl = jnp.asarray([s.unlabelled[1] for s in sessions])
+    tables = [s.prefs if isinstance(s.prefs, PrefTable) else as_table(s.prefs) for s in sessions]
+    states, info = _train_many(stack([s.state for s in sessions]), stack(tables),
+                               jnp.asarray([s.n_valid for s in sessions]), policy,
+                               stack([s.key for s in sessions]), cfg,
+                               jnp.asarray(cfg.epochs if epochs is None else epochs), unl_table, n_unl,
+                               lam, form_w)
+    return [(jax.tree.map(lambda x, i=i: x[i], states), jax.tree.map(lambda x, i=i: x[i], info))
+            for i in range(len(sessions))]

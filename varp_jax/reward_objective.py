@@ -193,7 +193,7 @@ def _masked_mean(x: jax.Array, w: jax.Array) -> jax.Array:
     return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def agent_term_value(form: str, params: dict, prefs: PrefBatch, policy_segments: Segments,
+def agent_term_value(form: str | jax.Array, params: dict, prefs: PrefBatch, policy_segments: Segments,
                      normalise: bool = False, net: Callable[[], nn.Module] | None = None) -> jax.Array:
     """The agent term L_agent before its weight ``lam``, for ONE member, in one of three forms.
 
@@ -218,7 +218,15 @@ def agent_term_value(form: str, params: dict, prefs: PrefBatch, policy_segments:
       labels). While active, its gradient raises ``r`` on the policy's states and lowers it on the
       preferred labelled segments in equal measure. ``T_pi`` puts it in return units, so that
       ``lam`` weighs it as the ``paper`` form's (1 when ``normalise``).
+
+    ``form`` may also be weights ``[len(AGENT_TERMS)]`` over the forms (a traced array): the weighted
+    sum of the three values. A run group trains runs of different forms in one vmapped call this way,
+    each run's weights one-hot (:func:`varp_jax.reward_model.train_runs`).
     """
+    if not isinstance(form, str):  # weights over AGENT_TERMS (a run group: each run's form one-hot)
+        w = jnp.asarray(form)
+        return sum(w[i] * agent_term_value(f, params, prefs, policy_segments, normalise, net)
+                   for i, f in enumerate(AGENT_TERMS))
     if form not in AGENT_TERMS:
         raise ValueError(f"unknown agent term {form!r}; known: {', '.join(AGENT_TERMS)}")
     if form != "relative":
@@ -237,7 +245,7 @@ def agent_term_value(form: str, params: dict, prefs: PrefBatch, policy_segments:
 
 def loss_terms(params: dict, prefs: PrefBatch, policy_segments: Segments | None, lam: float | jax.Array,
                normalise: bool = False, net: Callable[[], nn.Module] | None = None,
-               form: str = "paper") -> tuple[jax.Array, dict]:
+               form: str | jax.Array = "paper") -> tuple[jax.Array, dict]:
     """``varp_loss`` plus its parts ``{"bt", "agent", "logits"}`` (for metrics)."""
     logits = (segment_returns(params, prefs.obs_b, prefs.act_b, prefs.mask_b, normalise, net)
               - segment_returns(params, prefs.obs_a, prefs.act_a, prefs.mask_a, normalise, net))

@@ -49,6 +49,7 @@ from varp_jax.mjx.episodes import EpisodeReader
 from varp_jax.run_io import GracefulStop, NonFiniteError
 from varp_jax.train import loop as cpu_loop
 from varp_jax.train.learner import Trainer
+from varp_jax.train.phases import feedback_sessions
 from varp_jax.train.progress import progress_bar
 from varp_jax.train.seeds import act_deterministic, host_device
 from varp_jax.train.settings import Resolved, with_labeller
@@ -349,6 +350,7 @@ def _mjx_loop(learners: list[MJXTrainer], batch: _SeedBatch | None, t0: float, s
             print(f"first MJX device call done in {sec:.1f} s (compilation and "
                   f"{n * per_chunk * len(learners):,} env steps)", flush=True)
         bar.update(lead.step - prev)
+        feedback_sessions(learners)  # a group's runs: their reward models trained in one call
         for L, i in zip(learners, info, strict=True):
             L.after_step(i, t0, s0, bar if L is lead else None, prev=prev)
         cpu_loop.stop_if_asked(learners, stop)

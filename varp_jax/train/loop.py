@@ -18,6 +18,7 @@ from jax.tree_util import Partial
 from varp_jax.envs.pool import EnvPool
 from varp_jax.run_io import GracefulStop, RunInterrupted
 from varp_jax.train import seeds
+from varp_jax.train.phases import feedback_sessions
 from varp_jax.train.progress import progress_bar
 from varp_jax.train.seeds import act_and_split, act_and_split_seeds, by_device
 from varp_jax.train.settings import Resolved, env_seeds, pool_workers
@@ -165,8 +166,10 @@ def collect(learners: list[Trainer], pool: EnvPool, obs: np.ndarray) -> np.ndarr
 
 def after_step(learners: list[Trainer], pending: int, t0: float, s0: int, bar: Any) -> None:
     """What is due at this step, seed by seed (:meth:`Trainer.after_step`: the feedback session, then
-    logs, evaluations, checkpoints); ``pending``: the pool steps since the last SAC call."""
+    logs, evaluations, checkpoints); ``pending``: the pool steps since the last SAC call. When every
+    run's session is due, the runs' reward models train in one call first (:func:`feedback_sessions`)."""
     lead = learners[0]
+    feedback_sessions(learners)  # a group's runs: their reward models trained in one call
     for L in learners:
         L.pending = pending  # a checkpoint holds it
         if L is not lead:

@@ -7,6 +7,7 @@ methods use the state that ``Trainer.__init__`` and ``Trainer._init_host_side`` 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import jax
@@ -73,7 +74,18 @@ class Phases:
     def feedback_session(self) -> None:
         """Select, label, store, train the reward model, relabel the buffer (Algorithm 1, steps 2-4).
         With ``--async-feedback`` the training and relabel are left running on the device
-        (:meth:`settle_reward` reads their results)."""
+        (:meth:`settle_reward` reads their results). A run group trains its runs' reward models in
+        one call instead (:func:`feedback_sessions`); the halves are :meth:`session_inputs` and
+        :meth:`session_finish`."""
+        s = self.session_inputs()
+        self.session_finish(None if s is None else rm.train(
+            s.state, s.prefs, s.policy, s.key, s.cfg, epochs=self.r.reward_epochs, n_valid=s.n_valid,
+            unlabelled=s.unlabelled))
+
+    def session_inputs(self) -> rm.RunSession | None:
+        """The first half of a feedback session: select the queries, label and store them (SURF: and
+        its unlabelled pairs), draw the agent term's policy segments. Returns what the reward model
+        trains on (None: no labelled pair yet)."""
         r = self.r
         self.settle_reward()  # the session before: its results first (its rows are written in order)
         n = self.schedule.num_queries()
@@ -101,23 +113,34 @@ class Phases:
         policy = None
         if r.lam > 0:
             policy = self.store.policy_segments(256, r.reward.agent_segment_length, 10, self.rng)
-        info = None
-        if len(self.prefs) > 0:
-            pairs_dev, n_pairs = self.prefs.device_arrays()
-            self.reward_state, info = rm.train(self.reward_state, pairs_dev, policy, self._split(),
-                                               r.reward, epochs=r.reward_epochs, n_valid=n_pairs,
-                                               unlabelled=unlabelled)
-        host = dict(session_queries=float(n), session_labelled=float(stored),
-                    label_accuracy=preference_accuracy(labels, ret_a, ret_b))
+        self._session_host = dict(session_queries=float(n), session_labelled=float(stored),
+                                  label_accuracy=preference_accuracy(labels, ret_a, ret_b))
         if scfg is not None:
-            host["unlabelled_pairs"] = float(len(self.unlabelled))
-        self._reward_pending = (self.step, info, host)
-        if not r.run.async_feedback:
+            self._session_host["unlabelled_pairs"] = float(len(self.unlabelled))
+        if len(self.prefs) == 0:
+            return None
+        pairs_dev, n_pairs = self.prefs.device_arrays()
+        if policy is not None:
+            policy = rm.Segments(*(jnp.asarray(x) for x in policy))
+        return rm.RunSession(self.reward_state, pairs_dev, int(n_pairs), policy, self._split(), r.reward,
+                             unlabelled)
+
+    def session_finish(self, trained: tuple[rm.RewardState, dict] | None) -> None:
+        """The second half: take the trained reward model (None: nothing was trained), check its loss
+        unless ``--async-feedback``, relabel the replay buffer with it; after the first session
+        (PEBBLE), forget the critic learnt on the intrinsic reward."""
+        info = None
+        if trained is not None:
+            self.reward_state, info = trained
+        self._reward_pending = (self.step, info, self._session_host)
+        if not self.r.run.async_feedback:
             self.settle_reward()  # the loss is checked before the buffer is relabelled with it
         self.replay.relabel(Partial(self._predict, self.reward_state.params))
         if self.schedule.sessions == 1:  # PEBBLE: forget the critic learnt on the intrinsic reward
             self._reset_critic()
 
+    #: the host figures of the session under way (``session_inputs`` sets them, ``session_finish`` logs)
+    _session_host: dict[str, float] | None = None
     #: ``(step, training info, host figures)`` of a session whose reward training is not yet read
     _reward_pending: tuple[int, dict | None, dict[str, float]] | None = None
     #: ``--async-feedback``: metrics rows waiting for that training (see ``Trainer.log_row``)
@@ -214,3 +237,35 @@ class Phases:
             raise NonFiniteError(f"SAC loss is not finite at step {self.step} ({self.out}): {info}")
         self.sac_info = info
         self._refresh_host_actor()
+
+
+def feedback_sessions(learners: list[Any]) -> bool:
+    """A run group's feedback session, when every run's is due at this step (the runs share one
+    schedule): each run selects, labels and stores its own queries (:meth:`session_inputs`), the
+    reward models of all runs train in one vmapped device call
+    (:func:`varp_jax.reward_model.train_runs`), and each run relabels its buffer
+    (:meth:`session_finish`). Returns whether it ran; when it did not (one run, runs on several
+    devices, a session not due for every run), each run's ``after_step`` holds its own session."""
+    if len(learners) < 2 or len({L.device for L in learners}) > 1:
+        return False
+    if not all(L.pref_based and L.schedule.due(L.step) and len(L.store) >= 2 for L in learners):
+        return False
+    lead = learners[0]
+    tc = time.perf_counter()
+    with lead._doing(f"the feedback session at step {lead.step:,}"):
+        sessions = []
+        for L in learners:
+            with L.on_device():
+                sessions.append(L.session_inputs())
+        if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
+            trained = rm.train_runs(sessions, epochs=lead.r.reward_epochs)
+        else:
+            trained = [None if s is None else rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
+                                                       epochs=L.r.reward_epochs, n_valid=s.n_valid,
+                                                       unlabelled=s.unlabelled)
+                       for L, s in zip(learners, sessions, strict=True)]
+        for L, t in zip(learners, trained, strict=True):
+            with L.on_device():
+                L.session_finish(t)
+    lead._timed("feedback", tc)
+    return True
