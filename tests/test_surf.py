@@ -324,3 +324,28 @@ def test_surf_runs_on_the_mjx_backend(tmp_path):
     run_cli.main(_cfg(out, method="surf", segment="episode", lam=0.01, agent_term="relative"))
     rows = [r for r in rows_of(out) if r["kind"] == "metrics" and "surf_kept" in r]
     assert rows and rows[-1]["unlabelled_pairs"] > 0 and np.isfinite(rows[-1]["loss"])
+
+
+@pytest.mark.parametrize("budget", (None, 5))
+def test_a_run_groups_surf_sessions_in_one_call_equal_run_by_run(budget):
+    """`reward_model.train_runs` with SURF: two runs (lam 0, and the relative form at lam 0.05), each
+    with its own labelled and unlabelled pairs (33 and 40 of 40 stored), in one vmapped call, end
+    where each ends trained alone (float rounding); epochs and the fixed budget."""
+    rng = np.random.default_rng(12)
+    scfg = surf.SurfConfig(threshold_u=0.6, mu=2, crop_range=1, dataaug_window=1, segment_length=6)
+    base = dataclasses.replace(CFG, surf=scfg, session_minibatches=budget, epochs=3)
+    cfgs = [base, dataclasses.replace(base, lam=0.05, agent_term="relative")]
+    sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, c), rm.as_table(_net_pairs(rng, 16, 8)), 12,
+                              None if c.lam == 0 else rm.Segments(*_net_pairs(rng, 4, 8)[:3]),
+                              jax.random.key(20 + i), c, (_unl_table(rng, 40, 8), (33, 40)[i]))
+                for i, c in enumerate(cfgs)]
+    assert rm.why_not_shared(sessions) is None
+    together = rm.train_runs(sessions)
+    for s, (st_g, inf_g) in zip(sessions, together, strict=True):
+        st_a, inf_a = rm.train(s.state, s.prefs, s.policy, s.key, s.cfg, n_valid=s.n_valid,
+                               unlabelled=s.unlabelled)
+        assert int(st_g.step) == int(st_a.step) > 0
+        for k in ("loss", "surf_kept"):
+            np.testing.assert_allclose(float(inf_g[k]), float(inf_a[k]), rtol=1e-4, err_msg=k)
+        for x, y in zip(jax.tree.leaves(st_g.params), jax.tree.leaves(st_a.params), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
