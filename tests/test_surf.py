@@ -326,14 +326,14 @@ def test_surf_runs_on_the_mjx_backend(tmp_path):
     assert rows and rows[-1]["unlabelled_pairs"] > 0 and np.isfinite(rows[-1]["loss"])
 
 
-@pytest.mark.parametrize("budget", (None, 5))
-def test_a_run_groups_surf_sessions_in_one_call_equal_run_by_run(budget):
+def test_a_run_groups_surf_sessions_in_one_call_equal_run_by_run():
     """`reward_model.train_runs` with SURF: two runs (lam 0, and the relative form at lam 0.05), each
     with its own labelled and unlabelled pairs (33 and 40 of 40 stored), in one vmapped call, end
-    where each ends trained alone (float rounding); epochs and the fixed budget."""
+    where each ends trained alone (float rounding). SURF's epochs; the fixed budget in a group is the
+    same vmap of ``_train_budget``."""
     rng = np.random.default_rng(12)
     scfg = surf.SurfConfig(threshold_u=0.6, mu=2, crop_range=1, dataaug_window=1, segment_length=6)
-    base = dataclasses.replace(CFG, surf=scfg, session_minibatches=budget, epochs=3)
+    base = dataclasses.replace(CFG, surf=scfg, epochs=3)
     cfgs = [base, dataclasses.replace(base, lam=0.05, agent_term="relative")]
     sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, c), rm.as_table(_net_pairs(rng, 16, 8)), 12,
                               None if c.lam == 0 else rm.Segments(*_net_pairs(rng, 4, 8)[:3]),
