@@ -49,7 +49,8 @@ from varp_jax.reward_objective import _net_from_params as _net_from_params  # fo
 __all__ = ["AGENT_TERMS", "AgentTerm", "PrefBatch", "PrefTable", "REPORT_WINDOW", "RewardConfig",
            "RewardState", "RunSession", "Segments", "accuracy", "agent_term_value", "as_table", "bf16_net",
            "init", "loss_terms", "make_net", "member_predict", "pad_size", "predict", "pref_probs",
-           "segment_returns", "step_rewards", "train", "train_runs", "update", "varp_loss", "why_not_shared"]
+           "segment_returns", "step_rewards", "train", "train_runs", "train_session", "update", "varp_loss",
+           "why_not_shared"]
 
 
 def _optimizer(cfg: RewardConfig) -> optax.GradientTransformation:
@@ -235,6 +236,13 @@ def _train_core(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy
 _train = jax.jit(_train_core, static_argnames=("cfg",))
 
 
+def _check_budget(cfg: RewardConfig) -> None:
+    if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
+        raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
+    if cfg.session_stop_window is not None and cfg.session_stop_window < 1:
+        raise ValueError(f"session_stop_window must be >= 1 or None, got {cfg.session_stop_window}")
+
+
 def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_segments: Segments | None,
           key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None,
           unlabelled: tuple[PrefTable, int] | None = None) -> tuple[RewardState, dict]:
@@ -260,10 +268,7 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
     With ``cfg.surf`` (SURF, :mod:`varp_jax.surf`): ``unlabelled = (table, n)``, the unlabelled pairs
     as :meth:`PreferenceBuffer.device_arrays` gives them; every step adds their pseudo-labelled
     term and crops every segment, and the result adds ``surf_kept`` and ``surf_pseudo_acc``."""
-    if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
-        raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
-    if cfg.session_stop_window is not None and cfg.session_stop_window < 1:
-        raise ValueError(f"session_stop_window must be >= 1 or None, got {cfg.session_stop_window}")
+    _check_budget(cfg)
     n = int(np.shape(pref_buffer_arrays.label)[0]) if n_valid is None else int(n_valid)
     if n == 0:
         if cfg.session_minibatches is not None:
@@ -295,8 +300,6 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
                   unl_table, n_unl)
 
 
-
-
 @dataclasses.dataclass(frozen=True)
 class RunSession:
     """One run's share of a run group's feedback session: what :func:`train` takes for that run."""
@@ -307,6 +310,12 @@ class RunSession:
     key: jax.Array
     cfg: RewardConfig
     unlabelled: tuple[PrefTable, int] | None = None
+
+
+def train_session(s: RunSession, epochs: int | None = None) -> tuple[RewardState, dict]:
+    """One run's session (:class:`RunSession`) trained alone: :func:`train` on its padded pairs."""
+    return train(s.state, s.prefs, s.policy, s.key, s.cfg, epochs=epochs, n_valid=s.n_valid,
+                 unlabelled=s.unlabelled)
 
 
 def _shapes(tree: Any) -> Any:
@@ -363,16 +372,12 @@ def train_runs(sessions: list[RunSession], epochs: int | None = None) -> list[tu
     train one after another, as :func:`train`. The results agree with run-by-run training to float
     rounding (the vmapped matrix products round differently in the last bits)."""
     if why_not_shared(sessions) is not None:
-        return [train(s.state, s.prefs, s.policy, s.key, s.cfg, epochs=epochs, n_valid=s.n_valid,
-                      unlabelled=s.unlabelled) for s in sessions]
+        return [train_session(s, epochs) for s in sessions]
     cfg = sessions[0].cfg
-    if cfg.session_minibatches is not None and cfg.session_minibatches < 1:
-        raise ValueError(f"session_minibatches must be >= 1 or None, got {cfg.session_minibatches}")
+    _check_budget(cfg)
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)
     given = next((s.policy for s in sessions if s.policy is not None), None)
-    policy = None if given is None else stack([Segments(*(jnp.asarray(x) for x in
-                                                         (given if s.policy is None else s.policy)))
-                                               for s in sessions])
+    policy = None if given is None else stack([given if s.policy is None else s.policy for s in sessions])
     lam = jnp.asarray([s.cfg.lam if s.policy is not None else 0.0 for s in sessions], jnp.float32)
     form_w = jnp.asarray([[float(s.cfg.agent_term == f) for f in AGENT_TERMS] for s in sessions], jnp.float32)
     unl_table = n_unl = None

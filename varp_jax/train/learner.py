@@ -182,7 +182,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
         n = self.step - prev if prev is not None else r.num_envs
         if self._reward_pending is not None:  # --async-feedback: the last session's results, once ready
             self.settle_reward(wait=False)
-        if self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2:
+        if self.session_due():
             tc = time.perf_counter()
             with self._doing(f"the feedback session at step {self.step:,}"):
                 self.feedback_session()

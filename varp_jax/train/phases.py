@@ -78,9 +78,12 @@ class Phases:
         one call instead (:func:`feedback_sessions`); the halves are :meth:`session_inputs` and
         :meth:`session_finish`."""
         s = self.session_inputs()
-        self.session_finish(None if s is None else rm.train(
-            s.state, s.prefs, s.policy, s.key, s.cfg, epochs=self.r.reward_epochs, n_valid=s.n_valid,
-            unlabelled=s.unlabelled))
+        self.session_finish(None if s is None else rm.train_session(s, self.r.reward_epochs))
+
+    def session_due(self) -> bool:
+        """Whether the feedback session falls at the current step (a preference method, its schedule
+        says so, and at least two episodes are stored)."""
+        return self.pref_based and self.schedule.due(self.step) and len(self.store) >= 2
 
     def session_inputs(self) -> rm.RunSession | None:
         """The first half of a feedback session: select the queries, label and store them (SURF: and
@@ -248,7 +251,7 @@ def feedback_sessions(learners: list[Any]) -> bool:
     devices, a session not due for every run), each run's ``after_step`` holds its own session."""
     if len(learners) < 2 or len({L.device for L in learners}) > 1:
         return False
-    if not all(L.pref_based and L.schedule.due(L.step) and len(L.store) >= 2 for L in learners):
+    if not all(L.session_due() for L in learners):
         return False
     lead = learners[0]
     tc = time.perf_counter()
@@ -260,9 +263,7 @@ def feedback_sessions(learners: list[Any]) -> bool:
         if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
             trained = rm.train_runs(sessions, epochs=lead.r.reward_epochs)
         else:
-            trained = [None if s is None else rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
-                                                       epochs=L.r.reward_epochs, n_valid=s.n_valid,
-                                                       unlabelled=s.unlabelled)
+            trained = [None if s is None else rm.train_session(s, L.r.reward_epochs)
                        for L, s in zip(learners, sessions, strict=True)]
         for L, t in zip(learners, trained, strict=True):
             with L.on_device():
