@@ -623,6 +623,7 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
 
 _SLOW_SESSION = """
 import dataclasses, os, pathlib
+import varp_jax.launch as launch
 import varp_jax.train as T
 
 _resolve, _session = T.resolve, T.Trainer.feedback_session
@@ -630,6 +631,7 @@ _resolve, _session = T.resolve, T.Trainer.feedback_session
 
 def resolve(cfg):  # no early stop: the reward model trains for all of --reward-epochs (1e6: hours)
     r = _resolve(cfg)
+    pathlib.Path(os.environ["IN_SESSION"] + ".resolved").touch()  # the test checks this one was used
     return dataclasses.replace(r, reward=dataclasses.replace(r.reward, early_stop_acc=2.0))
 
 
@@ -638,7 +640,8 @@ def feedback_session(self):
     return _session(self)
 
 
-T.resolve, T.Trainer.feedback_session = resolve, feedback_session
+# the run resolves its config in varp_jax.launch (patched there: else the early stop ends the session)
+T.resolve, launch.resolve, T.Trainer.feedback_session = resolve, resolve, feedback_session
 if __name__ == "__main__":
     from experiments.run import cli
 
@@ -668,6 +671,7 @@ def test_second_interrupt_in_a_long_feedback_session_stops_at_once(tmp_path: Pat
         while not mark.exists() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         assert mark.exists() and proc.poll() is None, errf.read_text()[-2000:]
+        assert Path(f"{mark}.resolved").exists()  # no early stop: the session lasts for hours
         time.sleep(2)  # into the reward-model epochs
         kids = psutil.Process(proc.pid).children(recursive=True)
         assert kids  # the env pool's workers
@@ -678,7 +682,7 @@ def test_second_interrupt_in_a_long_feedback_session_stops_at_once(tmp_path: Pat
         assert "the feedback session at step 2,000 is under way" in first, first[-2000:]
         assert "continues from the checkpoint at step 1,000" in first
         time.sleep(2)
-        assert proc.poll() is None  # the first signal waits for the session
+        assert proc.poll() is None, errf.read_text()[-2000:]  # the first signal waits for the session
         t0 = time.monotonic()
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=60)

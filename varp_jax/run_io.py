@@ -458,6 +458,18 @@ def _step_of(path: Path) -> int:
     return int(path.name.removeprefix("step_"))
 
 
+def _remove_tree(path: Path, within_s: float = 10.0, settle_s: float = 0.2) -> None:
+    """Remove ``path`` until it stays gone for ``settle_s`` (after one write of an orbax save fails, its
+    other writer threads go on a while and may create their directories again under a tree being
+    removed: seen on a slower CPU), for at most ``within_s`` seconds."""
+    deadline = time.monotonic() + within_s
+    while True:
+        shutil.rmtree(path, ignore_errors=True)
+        time.sleep(settle_s)
+        if not path.exists() or time.monotonic() > deadline:
+            return
+
+
 class Checkpointer:
     """Atomic periodic checkpoints under ``root`` (see module docstring)."""
 
@@ -516,7 +528,7 @@ class Checkpointer:
             target = self.root / "LATEST"
             self._point_latest(final)
         except BaseException as e:
-            shutil.rmtree(tmp, ignore_errors=True)
+            _remove_tree(tmp)
             if target == self.root / "LATEST":  # complete, but LATEST could not name it: keep them in step
                 shutil.rmtree(final, ignore_errors=True)
             if not isinstance(e, Exception) or (code := write_errno(e)) is None:
