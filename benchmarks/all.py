@@ -42,7 +42,7 @@ class Bench:
 BENCHES = (
     Bench("sac", tiny=("--ks", "1", "10")),
     Bench("replay"),
-    Bench("reward", json_full="bench_reward_full"),
+    Bench("reward", tiny=("--tiny",), json_full="bench_reward_full"),
     Bench("sketch"),
     Bench("pool", tiny=("--tasks", "cheetah", "--workers", "1", "--steps", "20", "--no-render"),
           takes_out=True),

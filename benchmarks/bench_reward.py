@@ -238,6 +238,8 @@ def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> li
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--full", action="store_true", help="preset net 3x256, 1M relabel")
+    ap.add_argument("--tiny", action="store_true", help="smoke-test sizes (the tests): one segment length, "
+                                                       "10k relabel, one repeat")
     ap.add_argument("--budget", type=int, default=None, metavar="N",
                     help="only the session-training study: B-Pref's epochs vs N minibatches a session "
                          "at 1k/4k/8k labels of 50-step segments (64x64 net; 3x256 with --full)")
@@ -251,15 +253,17 @@ def main() -> None:
         return
     preset = rm.RewardConfig()
     cfg = preset if args.full else rm.RewardConfig(hidden=(64, 64))
-    sizes = (100_000, 1_000_000) if args.full else (100_000,)
-    rows = bench_updates(cfg, (50, 500), repeats=2) + bench_predict(cfg, sizes, repeats=2)
+    sizes = (100_000, 1_000_000) if args.full else (10_000,) if args.tiny else (100_000,)
+    reps = 1 if args.tiny else 2
+    rows = (bench_updates(cfg, (50,) if args.tiny else (50, 500), repeats=reps)
+            + bench_predict(cfg, sizes, repeats=reps))
     print_table(rows, f"reward model, ensemble {cfg.ensemble_size}, hidden {cfg.hidden}, "
                       f"{jax.default_backend()}")
     sessions = bench_sessions((2500, 9000) if args.full else (300,), t=500 if args.full else 50)
     print_table(sessions, "feedback session: handing the preference buffer to train (0 epochs)")
     table = bench_table(200 if args.full else 20)
     print_table(table, "preference buffer, whole-episode pairs on MetaWorld's schedule (T = 500)")
-    scale = scale_study(preset)
+    scale = scale_study(preset, seg_lens=(50,) if args.tiny else (50, 500))
     print_table(scale, "L_VLM scale at init vs segment length (preset net)")
     write_json("bench_reward" + ("_full" if args.full else ""), rows, scale_study=scale, sessions=sessions,
                table=table,

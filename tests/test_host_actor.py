@@ -109,9 +109,12 @@ def test_async_updates_lag_the_policy_by_one_call_and_change_no_update(
     assert t._sac_pending is None and np.isfinite(list(t.sac_info.values())).all()
 
 
+@pytest.mark.slow
 def test_async_run_checkpoints_and_resumes(tmp_path: Path) -> None:
     """A checkpoint waits for the call in flight (so the NaN guard has checked what it stores) and
-    holds the host actor's key; a run resumed from it acts with the checkpoint's policy and key."""
+    holds the host actor's key; a run resumed from it acts with the checkpoint's policy and key.
+    Slow (``bash scripts/test.sh -m slow``): in CI the interrupted --seeds run below checks the same
+    (its final checkpoints, host actor key included, equal the uninterrupted run's)."""
     out = tmp_path / "run"
     cfg = dict(steps=STEPS, host_actor=True, async_updates=True, checkpoint_every=1000)
     t = make_trainer(resolve(small_cfg(out, "pebble", **cfg)))

@@ -478,6 +478,7 @@ VMAP_ATOL = 1e-6  # see test_vmapped_chunk_equals_the_lone_program
 STRUCTURE = ("step", "episodes", "queries", "labels_used")  # what a vmapped seed logs exactly as alone
 
 
+@pytest.mark.slow
 def test_mjx_seeds_vmapped(mjx_run, tmp_path, monkeypatch):
     """``--seeds 0,1`` on the MJX backend: one vmapped program for both seeds, one run directory
     each. Interrupted at step 3000 and resumed (both seeds checkpoint and resume together), seed 0
@@ -485,7 +486,9 @@ def test_mjx_seeds_vmapped(mjx_run, tmp_path, monkeypatch):
     feedback sessions pairing the same episodes, evaluations at the same steps; its losses and
     returns are not compared: under vmap the SAC updates round differently in the last bits
     (test_vmapped_chunk_equals_the_lone_program), and the contact dynamics carry that into the
-    trajectories within a few chunks. Seed 1 differs; --resume of the finished seeds adds nothing."""
+    trajectories within a few chunks. Seed 1 differs; --resume of the finished seeds adds nothing.
+    Slow (``bash scripts/test.sh -m slow``): the vmapped program itself is compared with the lone one
+    in CI, by ``test_vmapped_chunk_equals_the_lone_program``."""
     from varp_jax.run_io import RunInterrupted
 
     out = tmp_path / "seeds"
@@ -561,13 +564,13 @@ def test_mjx_group_run_equals_the_run_alone(mjx_run, tmp_path, monkeypatch):
 
 def test_vmapped_chunk_equals_the_lone_program(tmp_path):
     """The device program itself, from a new run's carry: one chunk (the 200 seed steps of random
-    actions, then 12 SAC updates) of seed 0 alone and as row 0 of a 2-seed vmapped batch. The
-    environments, ring and episode buffers are equal bit for bit; the SAC state to VMAP_ATOL
-    (measured on this CPU: 1.2e-7 on the true reward, 2.1e-7 on the entropy reward), because
-    under vmap XLA batches the updates' matrix products and reductions, which round differently in
-    the last bits. In the
-    entropy phase the k-NN reward of the ring differs by rounding too (its scale, the std of
-    near-zero distances early in a run, magnifies it), and SAC learns from it."""
+    actions, then 12 SAC updates, on the entropy reward) of seed 0 alone and as row 0 of a 2-seed
+    vmapped batch. The environments, ring and episode buffers are equal bit for bit; the SAC state
+    to VMAP_ATOL (measured on this CPU: 2.1e-7; 1.2e-7 on the true reward, a phase no longer run
+    here to halve the test's compile time), because under vmap XLA batches the updates' matrix
+    products and reductions, which round differently in the last bits. The k-NN reward of the ring
+    differs by rounding too (its scale, the std of near-zero distances early in a run, magnifies
+    it), and SAC learns from it."""
     from varp_jax.train import resolve
 
     ts = [mjx_loop.MJXTrainer(resolve(_cfg(tmp_path / f"s{s}", seed=s))) for s in (0, 1)]
@@ -577,7 +580,7 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
                   predict=t._predict_static, n_fresh=t.n_fresh)
         copy = lambda c: jax.tree.map(jnp.copy, c)
         one = jnp.asarray(1, jnp.int32)
-        for phase, sac_atol, reward_rtol in (("true", VMAP_ATOL, 0.0), ("entropy", VMAP_ATOL, 1e-3)):
+        for phase, sac_atol, reward_rtol in (("entropy", VMAP_ATOL, 1e-3),):
             alone, _ = mjx_chunks.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
             batch = mjx_buffers.stack_seeds([copy(x.carry) for x in ts])
             batch, _ = mjx_chunks.run_chunks(t.task, batch, one, phase=phase, seeds=True, **kw)

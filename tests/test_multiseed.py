@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from varp_jax import sac
-from varp_jax.config import RunConfig
 from varp_jax.train.seeds import unstack_trees
 
 
@@ -21,43 +20,24 @@ def _data(key, n=256, d=5, a=2):
                           terminated=jnp.zeros((n,)), size=jnp.asarray(n, jnp.int32))
 
 
-def test_seeds_flag_writes_one_run_per_seed(tmp_path):
-    from experiments.run import main
-
-    out = tmp_path / "ms"
-    cfg = RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="3,4", out=str(out),
-                    progress=False, eval_episodes=1, checkpoint_every=2000, eval_every=2000, compile_cache="")
-    summaries = main(cfg)
-    assert len(summaries) == 2
-    for s in (3, 4):
-        run = out / f"s{s}"
-        conf = json.loads((run / "config.json").read_text())
-        assert conf["run"]["seed"] == s and conf["run"]["seeds"] is None
-        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-        assert rows[-1]["step"] == 2000
-        assert (run / "checkpoints" / "LATEST").exists() and (run / "labels.jsonl").exists()
-    r3, r4 = (json.loads((out / f"s{s}" / "summary.json").read_text()) for s in (3, 4))
-    assert r3["episode_return"] != r4["episode_return"], "two seeds gave identical episodes"
-
-
 _PER_DEVICE = r'''
 import os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import jax, jax.numpy as jnp, numpy as np
 sys.path.insert(0, os.getcwd())
 from tests.test_multiseed import _data
 from varp_jax import sac
 from varp_jax.train.seeds import seed_devices, unstack_trees, update_on_devices, update_seeds
 devs = jax.devices()
-assert len(devs) == 4
+assert len(devs) == 2
 cfg = sac.SACConfig(hidden=(16, 16), batch_size=32)
-keys = jax.random.split(jax.random.PRNGKey(1), 15)
-states = [sac.init(keys[i], 5, 2, cfg) for i in range(5)]
-datas = [_data(keys[5 + i], n=n) for i, n in enumerate((256, 100, 300, 64, 200))]
-ukeys = [keys[10 + i] for i in range(5)]
+keys = jax.random.split(jax.random.PRNGKey(1), 9)
+states = [sac.init(keys[i], 5, 2, cfg) for i in range(3)]
+datas = [_data(keys[3 + i], n=n) for i, n in enumerate((256, 100, 300))]
+ukeys = [keys[6 + i] for i in range(3)]
 ref, mref = update_seeds([jax.tree.map(jnp.copy, s) for s in states], datas, jnp.stack(ukeys), cfg, 5)
-where = seed_devices(5)
-assert [d.id for d in where] == [0, 1, 2, 3, 0], where
+where = seed_devices(3)
+assert [d.id for d in where] == [0, 1, 0], where
 assert seed_devices(1) is None
 put = lambda tree, d: jax.device_put(tree, d)
 on = lambda trees: [put(t, d) for t, d in zip(trees, where)]
@@ -67,26 +47,26 @@ for i, d in enumerate(where):  # each seed's new state and metrics stay on its d
 for i, (x, y) in enumerate(zip(ref, out)):
     for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
-for a, b in zip(unstack_trees(mref, 5), ms):
+for a, b in zip(unstack_trees(mref, 3), ms):
     np.testing.assert_allclose(float(a.critic_loss), float(b.critic_loss), rtol=2e-4)
 print("OK per device", sorted({d.id for d in where}))
 '''
 
 
 def test_seeds_updated_on_their_own_devices():
-    """5 seeds on 4 host CPU devices: seed i on device i % 4, one call per device (device 0 vmaps
+    """3 seeds on 2 host CPU devices: seed i on device i % 2, one call per device (device 0 vmaps
     its two seeds), each result stays on its seed's device and equals the one-device update."""
     import subprocess
     import sys
 
     res = subprocess.run([sys.executable, "-c", _PER_DEVICE], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "OK per device [0, 1, 2, 3]" in res.stdout
+    assert "OK per device [0, 1]" in res.stdout
 
 
 _END_TO_END = r'''
 import os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4 --xla_dump_to=" + sys.argv[1]
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_dump_to=" + sys.argv[1]
 import jax
 from varp_jax.train import loop, seeds
 calls, placed = [], []
@@ -105,20 +85,23 @@ seeds.update_on_devices, loop.run_learners = spy_update, spy_run
 from experiments.run import main
 from varp_jax.config import RunConfig
 if __name__ == "__main__":
-    main(RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="0,1,2,3,4",
-                   out=sys.argv[2], progress=False, eval_episodes=1, eval_every=1000,
-                   checkpoint_every=1000, num_envs=1, compile_cache=""))
-    assert calls and all(c == [[0], [1], [2], [3], [0]] for c in calls), calls[:3]
-    assert placed == [(0, [0]), (1, [1]), (2, [2]), (3, [3]), (0, [0])], placed
+    summaries = main(RunConfig(task="cheetah", method="pebble", small=True, steps=2000, seeds="3,4,5",
+                               out=sys.argv[2], progress=False, eval_episodes=1, eval_every=1000,
+                               checkpoint_every=1000, num_envs=1, compile_cache=""))
+    assert len(summaries) == 3
+    assert calls and all(c == [[0], [1], [0]] for c in calls), calls[:3]
+    assert placed == [(0, [0]), (1, [1]), (0, [0])], placed
     print("OK", len(calls))
 '''
 
 
-def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
-    """``--seeds 0,1,2,3,4`` (PEBBLE) on 4 CPU devices: seed i lives on device i % 4 (SAC and reward
-    states, key, replay mirror) through SAC calls and feedback sessions, and no program of the run
-    holds a collective: the seeds are independent. (An earlier sharded path unstacked its result
-    with an all-reduce per leaf, and XLA's CPU all-reduce deadlocked CI on 2 cores.)"""
+def test_seeds_run_end_to_end_on_two_host_devices(tmp_path):
+    """``--seeds 3,4,5`` (PEBBLE) on 2 CPU devices writes one run per seed (its own seed in its
+    config, its rows, checkpoint and labels; the seeds' episodes differ), and the i-th seed lives on
+    device i % 2 (SAC and reward states, key, replay mirror; device 0 vmaps two seeds) through SAC
+    calls and feedback sessions, and no program of the run holds a collective: the seeds are
+    independent. (An earlier sharded path unstacked its result with an all-reduce per leaf, and
+    XLA's CPU all-reduce deadlocked CI on 2 cores.)"""
     import os
     import subprocess
     import sys
@@ -130,9 +113,15 @@ def test_seeds_run_end_to_end_on_four_host_devices(tmp_path):
                          timeout=600, cwd=os.getcwd(), env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert res.returncode == 0, res.stderr[-3000:]
     assert "OK" in res.stdout
-    for s in range(5):
+    for s in (3, 4, 5):
         run = out / f"s{s}"
         assert (run / "summary.json").exists() and (run / "labels.jsonl").read_text().strip()
+        conf = json.loads((run / "config.json").read_text())
+        assert conf["run"]["seed"] == s and conf["run"]["seeds"] is None
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        assert rows[-1]["step"] == 2000 and (run / "checkpoints" / "LATEST").exists()
+    r3, r4 = (json.loads((out / f"s{s}" / "summary.json").read_text()) for s in (3, 4))
+    assert r3["episode_return"] != r4["episode_return"], "two seeds gave identical episodes"
     files = sorted(dump.glob("*after_optimizations.txt"))
     texts = [p.read_text() for p in files]
     assert any("update_seeds" in t for t in texts) and any("update_many" in t for t in texts)
