@@ -39,11 +39,15 @@ part() {  # part NAME FILES...: one pytest process with its own temporary direct
   "$PY" -m pytest -q -p no:cacheprovider --durations=15 --basetemp="$tmp/$name" "$@"
 }
 rc=0
-if [ "${VARP_TESTS_SEQUENTIAL:-0}" = 1 ]; then
-  for name in a b b2 c; do
+in_turn() {  # in_turn NAME...: the parts one after the other; rc keeps the first failure's code
+  local name
+  for name in "$@"; do
     declare -n files="$name"
     part "$name" "${files[@]}" || { r=$?; rc=$((rc ? rc : r)); }
   done
+}
+if [ "${VARP_TESTS_SEQUENTIAL:-0}" = 1 ]; then
+  in_turn a b b2 c
   rm -rf "$tmp"
   exit "$rc"
 fi
@@ -51,10 +55,7 @@ t0=$SECONDS
 part b "${b[@]}" > "$tmp/b.log" 2>&1 &
 pid_b=$!
 trap 'kill "$pid_b" 2>/dev/null || true' EXIT
-for name in a b2 c; do
-  declare -n files="$name"
-  part "$name" "${files[@]}" || { r=$?; rc=$((rc ? rc : r)); }
-done
+in_turn a b2 c
 echo "[test.sh] parts a, b2 and c done after $((SECONDS - t0)) s; waiting for part b (tests/test_mjx.py .. tests/test_pipeline.py)"
 wait "$pid_b" || { r=$?; rc=$((rc ? rc : r)); }
 trap - EXIT

@@ -626,7 +626,7 @@ import dataclasses, os, pathlib
 import varp_jax.launch as launch
 import varp_jax.train as T
 
-_resolve, _session = T.resolve, T.Trainer.feedback_session
+_resolve, _session = launch.resolve, T.Trainer.feedback_session
 
 
 def resolve(cfg):  # no early stop: the reward model trains for all of --reward-epochs (1e6: hours)
@@ -641,7 +641,7 @@ def feedback_session(self):
 
 
 # the run resolves its config in varp_jax.launch (patched there: else the early stop ends the session)
-T.resolve, launch.resolve, T.Trainer.feedback_session = resolve, resolve, feedback_session
+launch.resolve, T.Trainer.feedback_session = resolve, feedback_session
 if __name__ == "__main__":
     from experiments.run import cli
 
