@@ -4,7 +4,9 @@ Markdown in ``report.md``), from the seeds :func:`experiments.study_report.load_
 * ``results.csv``: one row per requested seed of every cell (:data:`COLUMNS`): the cell, the task
   (canonical, e.g. ``soccer-v3``), method, lam and agent-term form the seed trained with (its
   config.json), ``status`` (done: summary.json; partial: started, not finished; missing: no results),
-  the steps and wall time, the last evaluation (``eval_step``, ``eval_success``, ``eval_return``) and
+  the steps and wall time (the run's step-loop seconds over all its processes: summary.json's
+  ``wall_s_total``, or ``wall_s`` in summaries written before it), the last evaluation
+  (``eval_step``, ``eval_success``, ``eval_return``) and
   ``episode_return``, ``labels_used``, ``misalignment`` (summary.json; a partial seed's last metrics
   row). An empty field: not reported (no success on dm_control, no labels for SAC) or not run.
 * ``summary.csv``: per cell, the finished seeds of the requested ones and the mean and sample standard
@@ -57,7 +59,9 @@ def seed_rows(cells: Sequence[Any], seeds: Sequence[int]) -> list[dict[str, Any]
                 for k in ("episode_return", "labels_used", "misalignment"):
                     row[k] = src.get(k)
                 row["steps"] = s.summary.get("steps", s.steps) if s.finished else s.steps
-                row["wall_s"] = s.summary.get("wall_s") if s.finished else None
+                # the run's loop seconds over all its processes (wall_s_total; older summaries hold only
+                # the last process's wall_s)
+                row["wall_s"] = s.summary.get("wall_s_total", s.summary.get("wall_s")) if s.finished else None
                 ev = _last(s.eval, "eval_return")
                 row.update(eval_step=ev.get("step"), eval_success=ev.get("eval_success"),
                            eval_return=ev.get("eval_return"))

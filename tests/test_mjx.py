@@ -286,7 +286,8 @@ def test_mjx_run_end_to_end_and_resume(mjx_run, tmp_path):
     evals = [json.loads(x) for x in (out / "eval.jsonl").read_text().splitlines()]
     assert evals[-1]["step"] == 8000 and np.isfinite(evals[-1]["eval_return"])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 8000
+    assert summary["steps"] == 8000 and summary["resumed_at"] == 6000 and summary["steps_per_s"] > 0
+    assert summary["wall_s_total"] > summary["wall_s"] > 0  # the first process's loop seconds included
     firsts = [e for e in map(json.loads, (out / "events.jsonl").read_text().splitlines())
               if e["event"] == "first_device_call"]
     assert [e["step"] > 0 and e["seconds"] > 0 for e in firsts] == [True, True]  # each process's first call

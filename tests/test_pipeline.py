@@ -615,6 +615,12 @@ def test_interrupt_writes_a_checkpoint_and_resume_continues(tmp_path: Path, sig:
     assert (event["step"], event["event"], event["signal"]) == (step, "interrupted", signal.Signals(sig).name)
     summary = run_cli.main(small_cfg(out, "pebble", resume=True, checkpoint_every=100_000))
     assert summary["steps"] == STEPS
+    # the summary's wall time and rate are this process's; wall_s_total adds the interrupted one's loop
+    assert summary["resumed_at"] == step and summary["wall_s"] > 0
+    assert summary["steps_per_s"] == pytest.approx((STEPS - step) / summary["wall_s"])
+    assert summary["wall_s_total"] > summary["wall_s"]
+    written = json.loads((out / "summary.json").read_text())
+    assert written["wall_s_total"] == pytest.approx(summary["wall_s_total"])
     events = [e["event"] for e in read_jsonl(out / "events.jsonl")]
     assert events == ["interrupted", "resumed", "episodes_restored"]
     steps = [r["step"] for r in read_jsonl(metrics)]

@@ -194,7 +194,7 @@ def test_no_import_circle_between_runner_and_report() -> None:
 
 
 def _seed(d: Path, *, lam: float, form: str, ret: float, labels: int, done: bool = True,
-          step: int = 1000) -> None:
+          step: int = 1000, total: float | None = None) -> None:
     d.mkdir(parents=True)
     conf = {"task": "cheetah-run", "lam": lam, "run": {"method": "pebble"}, "reward": {"agent_term": form}}
     (d / "config.json").write_text(json.dumps(conf))
@@ -204,6 +204,8 @@ def _seed(d: Path, *, lam: float, form: str, ret: float, labels: int, done: bool
     if done:
         summary = {"steps": step, "wall_s": 10.0 + ret, "labels_used": labels, "episode_return": ret - 1,
                    "misalignment": 0.25}
+        if total is not None:  # a resumed run's summary: wall_s is its last process's
+            summary["wall_s_total"] = total
         (d / "summary.json").write_text(json.dumps(summary))
 
 
@@ -216,7 +218,7 @@ def test_report_tables_of_every_seed_and_cell(tmp_path: Path) -> None:
     _seed(res / a / "seed0", lam=0.0, form="relative", ret=10.0, labels=100)
     _seed(res / a / "seed1", lam=0.0, form="relative", ret=20.0, labels=100)
     _seed(res / a / "seed2", lam=0.0, form="relative", ret=99.0, labels=50, done=False, step=500)
-    _seed(res / b / "seed1", lam=0.01, form="relative", ret=30.0, labels=100)
+    _seed(res / b / "seed1", lam=0.01, form="relative", ret=30.0, labels=100, total=77.0)
     md = study_report.write_report(s, res, tmp_path / "out").read_text()
     with (tmp_path / "out" / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -229,6 +231,7 @@ def test_report_tables_of_every_seed_and_cell(tmp_path: Path) -> None:
     assert (r["eval_step"], r["eval_return"], r["episode_return"], r["labels_used"]) == (
         "1000", "20.0", "19.0", "100")
     assert rows[2]["steps"] == "500" and rows[2]["wall_s"] == "" and rows[3]["eval_return"] == ""
+    assert rows[4]["wall_s"] == "77.0"  # all of a resumed run's processes, not its last one (40.0)
     with (tmp_path / "out" / "summary.csv").open() as f:
         ga, gb = list(csv.DictReader(f))
     assert (ga["seeds"], ga["of"], float(ga["eval_return_mean"])) == ("2", "3", 15.0)

@@ -281,6 +281,8 @@ def run_mjx(learners: list[MJXTrainer]) -> list[dict[str, Any]]:
         for i, L in enumerate(learners):
             L.attach(batch, i)
     t0, s0 = time.time(), lead.step
+    for L in learners:
+        L.loop_t0 = t0
     bar = progress_bar(r.steps, s0, r.run.progress)
     info: list[dict[str, float]] = [{} for _ in learners]
     try:
@@ -290,8 +292,7 @@ def run_mjx(learners: list[MJXTrainer]) -> list[dict[str, Any]]:
             info = _mjx_loop(learners, batch, t0, s0, bar, stop)
     finally:
         bar.close()
-    wall = time.time() - t0
-    return [{"steps": L.step, "wall_s": wall, **L._row(i, 0.0)} for L, i in zip(learners, info, strict=True)]
+    return [L.summary(i, s0) for L, i in zip(learners, info, strict=True)]
 
 
 def _mjx_loop(learners: list[MJXTrainer], batch: _SeedBatch | None, t0: float, s0: int, bar: Any,

@@ -74,10 +74,12 @@ class Checkpointing:
                 "recent": self._recent_on_host()[-100:],
                 "act_key": None if self.act_key is None else np.asarray(self.act_key),
                 "eval_owed": self._eval_owed, "eval": self._eval_snapshot(), "sac_info": dict(self.sac_info),
-                "unlabelled": None if self.unlabelled is None else self.unlabelled.state_dict(copy=False)}
+                "unlabelled": None if self.unlabelled is None else self.unlabelled.state_dict(copy=False),
+                "wall_s": self.loop_seconds()}
 
     def _load_host_side(self, host: dict[str, Any]) -> None:
         self.step, self.episodes = int(host["step"]), int(host["episodes"])
+        self.wall_before = float(host.get("wall_s", 0.0))  # absent in checkpoints written before it
         self.store.load_state_dict(host["store"])
         self.prefs.load_state_dict(host["prefs"])
         if self.unlabelled is not None and host.get("unlabelled") is not None:  # --method surf

@@ -116,6 +116,8 @@ class Trainer(Phases, Evaluation, Checkpointing):
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
         self._stop: GracefulStop | None = None  # the running loop's signal handler (names long work)
         self.timers: dict[str, float] = {}
+        self.wall_before = 0.0  # loop seconds of the processes before this one (a resumed run's checkpoint)
+        self.loop_t0: float | None = None  # when this process's step loop began (time.time())
         self.sac_info: dict[str, float] = {}  # the losses of the last SAC call that was checked
         self._sac_pending: Any = None  # the metrics of a SAC call still on the device (not checked)
         self.act_key: jax.Array | None = None  # host actor only
@@ -133,6 +135,21 @@ class Trainer(Phases, Evaluation, Checkpointing):
         sec = time.perf_counter() - t0
         self.timers[name] = self.timers.get(name, 0.0) + sec
         return sec
+
+    def loop_seconds(self) -> float:
+        """Seconds of step loop this run has had so far, over every process that led to its state: the
+        checkpoint's count (the processes before a resume) plus this process's loop time."""
+        return self.wall_before + (time.time() - self.loop_t0 if self.loop_t0 is not None else 0.0)
+
+    def summary(self, sac_info: dict[str, float], s0: int) -> dict[str, Any]:
+        """The summary this process returns at the end of its loop (``summary.json``): the last metrics
+        row's figures, ``wall_s`` and ``steps_per_s`` of this process (its steps from ``s0``), and
+        ``wall_s_total``, the loop seconds of the whole run over its processes (:meth:`loop_seconds`).
+        The ``time_*`` stage timers are this process's."""
+        wall = time.time() - self.loop_t0 if self.loop_t0 is not None else 0.0
+        sps = (self.step - s0) / wall if wall > 0 else 0.0
+        return {"steps": self.step, "wall_s": wall, "wall_s_total": self.loop_seconds(), "resumed_at": s0,
+                **self._row(sac_info, sps)}
 
     def _split(self) -> jax.Array:
         self.key, k = jax.random.split(self.key)

@@ -44,6 +44,8 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
     obs = start_episodes(learners, pool).reshape(S, n, -1)
     k_steps = max(1, int(r.run.update_every * n * r.utd))
     t0, s0 = time.time(), learners[0].step
+    for L in learners:
+        L.loop_t0 = t0
     bar = progress_bar(r.steps, s0, r.run.progress)
     try:
         with GracefulStop(learners[0].resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint at the
@@ -55,8 +57,7 @@ def run_learners(learners: list[Trainer], pool: EnvPool) -> list[dict[str, Any]]
             L.settle_reward()
     finally:
         bar.close()
-    wall = time.time() - t0
-    return [{"steps": L.step, "wall_s": wall, **L._row(L.sac_info, 0.0)} for L in learners]
+    return [L.summary(L.sac_info, s0) for L in learners]
 
 
 def run_then_close(learners: list[Trainer], body: Callable[[], Any], *,
