@@ -7,13 +7,15 @@
 The K runs are the locomotion study's group: PEBBLE, the paper, penalise and relative forms (at the
 study's lams), cycled over as many seeds as K needs (K = 4: one seed of each; K = 20: five seeds).
 Quick size: ``--small`` networks (2 environments a run). ``--full``: the study's sizes (the DMC
-preset, 128 environments a run and 1/16 update per step; 20,000 steps unless ``--steps``), for the
-GPU machine. Each K is measured once, right after one run alone of the same settings, both as fresh
-processes (their compilation included; the persistent compilation cache is off). Each measurement
-is written to ``<out>/group-<name>-k<K>.json`` with ``runs``, ``steps``, ``wall_s`` (the group's
-process), ``wall_s_one`` (the lone run's), ``loop_s`` / ``loop_s_one`` (the training loops', from
-summary.json), ``ratio`` (wall_s / wall_s_one), ``stages_s`` / ``stages_s_one`` (the loops' stage
-timers: act, env, store, sac, feedback, eval, checkpoint), ``backend``, ``hardware``, ``commit`` and ``date``.
+preset networks; on CPU environments the locomotion study's 16 environments a run, 1/8 update per
+step, the host actor and asynchronous evaluations; 20,000 steps unless ``--steps``, so one feedback
+session, at 16,000), for the GPU machine. Each K is measured once, right after one run alone of the
+same settings, both as fresh processes (their compilation included; the persistent compilation cache
+is off). Each measurement is written to ``<out>/group-<name>-k<K>.json`` with ``runs``, ``steps``,
+``wall_s`` (the group's process), ``wall_s_one`` (the lone run's), ``loop_s`` / ``loop_s_one`` (the
+training loops', from summary.json), ``ratio`` (wall_s / wall_s_one), ``stages_s`` /
+``stages_s_one`` (the loops' stage timers: act, env, store, sac, feedback, eval, checkpoint),
+``backend``, ``hardware``, ``commit`` and ``date``.
 Times are measured, never judged.
 """
 
@@ -87,8 +89,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             "--eval-every", str(steps)]
     if a.full:
         base += ["--log-every", str(steps // 4)]
-        if a.backend == "cpu":
-            base += ["--num-envs", "128", "--utd", "0.0625"]
+        if a.backend == "cpu":  # studies/locomotion.toml's schedule on CPU environments
+            base += ["--num-envs", "16", "--utd", "0.125", "--host-actor", "True", "--async-eval"]
     else:
         base += ["--small", "--log-every", str(steps // 4), "--checkpoint-every", str(steps)]
     sys.path.insert(0, str(REPO))
