@@ -146,7 +146,8 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     alone; the group is interrupted at step 600 (every run checkpoints) and resumed. The group's
     reward models train in one vmapped call per session (``reward_model.train_runs``). The same labels
     and schedule, and the same rows to a tolerance a little wider than the seeds test's: the group's
-    SAC update is the vmapped one, whose float differences grow over the run's updates."""
+    SAC update is the vmapped one, whose float differences grow over the run's updates. Its
+    evaluations run side by side (``evaluate_runs``) and give the lone run's evaluation rows."""
     from experiments.run import main
     from varp_jax.run_io import RunInterrupted
     from varp_jax.train import loop
@@ -167,6 +168,10 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     shared = []  # the group's sessions: the 4 runs' reward models in one vmapped call each
     real_many = rm._train_many
     monkeypatch.setattr(rm, "_train_many", lambda *a, **k: shared.append(len(a[2])) or real_many(*a, **k))
+    together = []  # the steps whose evaluations the group ran side by side (evaluate_runs)
+    real_eval = loop.evaluate_runs
+    monkeypatch.setattr(loop, "evaluate_runs",
+                        lambda ls: (together.append(ls[0].step) or True) if real_eval(ls) else False)
     with pytest.raises(RunInterrupted):
         main(RunConfig(**group))
     assert shared and set(shared) == {4}, shared
@@ -175,6 +180,7 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
         for s in (0, 1):
             assert (grp / name / f"s{s}" / "checkpoints" / "step_000000600").is_dir(), (name, s)
     main(RunConfig(**group, resume=True))
+    assert together == [600, 1200], together
     events = [json.loads(x)["event"] for x in (grp / "rel" / "s0" / "events.jsonl").read_text().splitlines()]
     assert events[-3:] == ["interrupted", "resumed", "episodes_restored"], events
     one = grp / "rel" / "s0"

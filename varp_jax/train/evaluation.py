@@ -1,11 +1,13 @@
 """One seed's evaluations: the deterministic policy in a separate pool of environments, in the loop
-or (``--async-eval``) in a thread beside it.
+or (``--async-eval``) in a thread beside it. A run group's evaluations that fall in the loop run side
+by side (:func:`evaluate_runs`).
 
 :class:`Evaluation` is a part of :class:`~varp_jax.train.learner.Trainer` (and of the MJX trainer): its
 methods use the state that ``Trainer._init_host_side`` sets up (``_eval_*``)."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -99,3 +101,45 @@ class Evaluation:
         self._eval_future = None
         if self._eval_pool is not None:
             self._eval_pool.kill()
+
+
+def evaluate_runs(learners: list[Any]) -> bool:
+    """A run group's evaluations at this step, side by side: each run's episodes in its own evaluation
+    pool, as alone, but the runs' evaluations in threads at once instead of one after another (the
+    policy calls release the GIL and the environments are worker processes). Only for evaluations
+    the loop would wait for: every run's is due now, no feedback session is still due, and the
+    evaluation is not ``--async-eval``'s in-thread one (that one already runs beside the loop). Each
+    run's result waits in ``_eval_done`` for its own :meth:`Trainer.evaluate_and_checkpoint`, which
+    writes the row where the run alone would. Returns whether it ran."""
+    if len(learners) < 2 or len({L.device for L in learners}) > 1:
+        return False
+    lead, r = learners[0], learners[0].r
+    if lead.step < r.steps and r.run.async_eval:
+        return False
+    if any(L.session_due() for L in learners):
+        return False
+    if not all(L._due(L.r.eval_every, L.r.num_envs) for L in learners):
+        return False
+    tc = time.perf_counter()
+    with lead._doing(f"the evaluations at step {lead.step:,}"):
+        policies = []
+        for L in learners:  # what Evaluation.evaluate does first, run by run
+            L.finish_eval()
+            L.collect_updates()
+            L._ensure_eval_pool()
+            policies.append(L._eval_policy())
+        ex = ThreadPoolExecutor(max_workers=len(learners), thread_name_prefix="eval-group")
+        try:
+            futures = [ex.submit(L._eval_episodes, p) for L, p in zip(learners, policies, strict=True)]
+            results = [f.result() for f in futures]
+        except BaseException:  # a failed evaluation, or a stop at once: the other threads end on the
+            for L in learners:  # broken pipes of their killed pools instead of finishing their episodes
+                if L._eval_pool is not None:
+                    L._eval_pool.kill()
+            raise
+        finally:
+            ex.shutdown(wait=False)
+    for L, res in zip(learners, results, strict=True):
+        L._eval_done = (L.step, res)
+    lead._timed("eval", tc)
+    return True

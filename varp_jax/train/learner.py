@@ -114,6 +114,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
         self._eval_exec: ThreadPoolExecutor | None = None  # --async-eval: the evaluation thread
         self._eval_future: tuple[int, Future] | None = None  # (step, result) of the evaluation in flight
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
+        self._eval_done: tuple[int, dict[str, float]] | None = None  # a group's evaluation of this step
         self._stop: GracefulStop | None = None  # the running loop's signal handler (names long work)
         self.timers: dict[str, float] = {}
         self.wall_before = 0.0  # loop seconds of the processes before this one (a resumed run's checkpoint)
@@ -244,7 +245,10 @@ class Trainer(Phases, Evaluation, Checkpointing):
             self.start_eval()
             self._timed("eval", tc)
             return
-        if eval_due:
+        done, self._eval_done = self._eval_done, None
+        if eval_due and done is not None and done[0] == self.step:  # the group evaluated it (evaluate_runs)
+            self.log.write("eval", {"step": self.step, **done[1]})
+        elif eval_due:
             tc = time.perf_counter()
             with self._doing(f"the evaluation at step {self.step:,}"):
                 self.log.write("eval", {"step": self.step, **self.evaluate()})

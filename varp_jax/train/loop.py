@@ -18,6 +18,7 @@ from jax.tree_util import Partial
 from varp_jax.envs.pool import EnvPool
 from varp_jax.run_io import GracefulStop, RunInterrupted
 from varp_jax.train import seeds
+from varp_jax.train.evaluation import evaluate_runs
 from varp_jax.train.phases import feedback_sessions
 from varp_jax.train.progress import progress_bar
 from varp_jax.train.seeds import act_and_split, act_and_split_seeds, by_device
@@ -171,12 +172,14 @@ def after_step(learners: list[Trainer], pending: int, t0: float, s0: int, bar: A
     run's session is due, the runs' reward models train in one call first (:func:`feedback_sessions`)."""
     lead = learners[0]
     feedback_sessions(learners)  # a group's runs: their reward models trained in one call
-    for L in learners:
+    infos = [L.sac_info for L in learners]  # the rows' SAC losses: those before the evaluation's check
+    evaluate_runs(learners)  # a group's evaluations due now, side by side
+    for L, info in zip(learners, infos, strict=True):
         L.pending = pending  # a checkpoint holds it
         if L is not lead:
             L.timers = lead.timers
         with L.on_device():
-            L.after_step(L.sac_info, t0, s0, bar if L is lead else None)
+            L.after_step(info, t0, s0, bar if L is lead else None)
 
 
 def act_all(learners: list[Trainer], obs: np.ndarray) -> np.ndarray:
