@@ -169,6 +169,8 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     real_many = rm._train_many
     monkeypatch.setattr(rm, "_train_many", lambda *a, **k: shared.append(len(a[2])) or real_many(*a, **k))
     together = []  # the steps whose evaluations the group ran side by side (evaluate_runs)
+    from varp_jax.train import evaluation
+    monkeypatch.setattr(evaluation, "eval_threads", lambda runs: min(runs, 4))  # as on 8 cores, here too
     real_eval = loop.evaluate_runs
     monkeypatch.setattr(loop, "evaluate_runs",
                         lambda ls: (together.append(ls[0].step) or True) if real_eval(ls) else False)
@@ -203,3 +205,12 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     assert gap(peb) > 3 * gap(g), (gap(peb), gap(g))
     # and seed 1 of the relative run is not seed 0's
     assert _rows(grp / "rel" / "s1", "metrics.jsonl")[-1]["episode_return"] != g[-1]["episode_return"]
+
+
+def test_a_group_evaluates_side_by_side_only_where_cores_allow(monkeypatch):
+    """Half the cores at once (at most the runs), and one after another below 4 cores."""
+    from varp_jax.train import evaluation
+
+    for cores, runs, want in ((2, 20, 1), (3, 20, 1), (4, 20, 2), (16, 20, 8), (16, 4, 4), (None, 20, 1)):
+        monkeypatch.setattr(evaluation.os, "cpu_count", lambda c=cores: c)
+        assert evaluation.eval_threads(runs) == want, (cores, runs)

@@ -7,6 +7,7 @@ methods use the state that ``Trainer._init_host_side`` sets up (``_eval_*``)."""
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -103,6 +104,14 @@ class Evaluation:
             self._eval_pool.kill()
 
 
+def eval_threads(runs: int) -> int:
+    """How many of a group's ``runs`` evaluate at once (:func:`evaluate_runs`): half the CPU cores, so
+    that each evaluating run has a core for its policy calls beside its pool's workers; 1 (one run
+    after another) below 4 cores, where the runs' evaluations only compete for the same two cores."""
+    cores = os.cpu_count() or 1
+    return 1 if cores < 4 else max(1, min(runs, cores // 2))
+
+
 def evaluate_runs(learners: list[Any]) -> bool:
     """A run group's evaluations at this step, side by side: each run's episodes in its own evaluation
     pool, as alone, but the runs' evaluations in threads at once instead of one after another (the
@@ -110,8 +119,11 @@ def evaluate_runs(learners: list[Any]) -> bool:
     the loop would wait for: every run's is due now, no feedback session is still due, and the
     evaluation is not ``--async-eval``'s in-thread one (that one already runs beside the loop). Each
     run's result waits in ``_eval_done`` for its own :meth:`Trainer.evaluate_and_checkpoint`, which
-    writes the row where the run alone would. Returns whether it ran."""
-    if len(learners) < 2 or len({L.device for L in learners}) > 1:
+    writes the row where the run alone would. At most :func:`eval_threads` runs evaluate at once; with
+    fewer than two (a 2-core machine, where 20 runs' evaluations side by side took 76 s against 56 s
+    one after another) the runs evaluate one after another as before. Returns whether it ran."""
+    width = eval_threads(len(learners))
+    if width < 2 or len({L.device for L in learners}) > 1:
         return False
     lead, r = learners[0], learners[0].r
     if lead.step < r.steps and r.run.async_eval:
@@ -128,7 +140,7 @@ def evaluate_runs(learners: list[Any]) -> bool:
             L.collect_updates()
             L._ensure_eval_pool()
             policies.append(L._eval_policy())
-        ex = ThreadPoolExecutor(max_workers=len(learners), thread_name_prefix="eval-group")
+        ex = ThreadPoolExecutor(max_workers=width, thread_name_prefix="eval-group")
         try:
             futures = [ex.submit(L._eval_episodes, p) for L, p in zip(learners, policies, strict=True)]
             results = [f.result() for f in futures]
