@@ -189,6 +189,10 @@ def test_a_run_in_a_group_gives_the_rows_it_gives_alone(tmp_path, monkeypatch):
     conf = json.loads((one / "config.json").read_text())
     assert conf["run"]["lam"] == 0.01 and conf["run"]["agent_term"] == "relative" and conf["run"]["seed"] == 0
     a, g = _rows(alone, "metrics.jsonl"), _rows(one, "metrics.jsonl")
+    for out in (alone, one):  # a session's three parts are timed within its whole, alone and in a group
+        last = _rows(out, "metrics.jsonl")[-1]
+        parts = [last[f"time_feedback_{p}"] for p in ("inputs", "train", "finish")]
+        assert min(parts) > 0 and sum(parts) <= last["time_feedback"] + 1e-6, (out, parts, last)
     assert [r["step"] for r in a] == [r["step"] for r in g] == [200, 400, 600, 800, 1000, 1200]
     assert [r["labels_used"] for r in a] == [r["labels_used"] for r in g] and a[-1]["labels_used"] > 0
     for key in ("episode_return", "learned_return", "loss", "misalignment"):

@@ -76,9 +76,16 @@ class Phases:
         With ``--async-feedback`` the training and relabel are left running on the device
         (:meth:`settle_reward` reads their results). A run group trains its runs' reward models in
         one call instead (:func:`feedback_sessions`); the halves are :meth:`session_inputs` and
-        :meth:`session_finish`."""
+        :meth:`session_finish`. The timers ``feedback_inputs``, ``feedback_train`` and
+        ``feedback_finish`` split the session's time into these three parts (:func:`_train_timed`)."""
+        tc = time.perf_counter()
         s = self.session_inputs()
-        self.session_finish(None if s is None else rm.train_session(s, self.r.reward_epochs))
+        self._timed("feedback_inputs", tc)
+        epochs = self.r.reward_epochs
+        trained = _train_timed(self, lambda: None if s is None else [rm.train_session(s, epochs)])
+        tc = time.perf_counter()
+        self.session_finish(None if trained is None else trained[0])
+        self._timed("feedback_finish", tc)
 
     def session_due(self) -> bool:
         """Whether the feedback session falls at the current step (a preference method, its schedule
@@ -242,6 +249,18 @@ class Phases:
         self._refresh_host_actor()
 
 
+def _train_timed(lead: Any, train: Any) -> Any:
+    """``train()`` (the session's reward training, dispatched to the device) timed as
+    ``feedback_train`` up to its results being ready; with ``--async-feedback`` only its dispatch (the
+    training then runs beside the loop)."""
+    tc = time.perf_counter()
+    out = train()
+    if out is not None and not lead.r.run.async_feedback:
+        jax.block_until_ready([t for t in out if t is not None])
+    lead._timed("feedback_train", tc)
+    return out
+
+
 def feedback_sessions(learners: list[Any]) -> bool:
     """A run group's feedback session, when every run's is due at this step (the runs share one
     schedule): each run selects, labels and stores its own queries (:meth:`session_inputs`), the
@@ -257,16 +276,23 @@ def feedback_sessions(learners: list[Any]) -> bool:
     tc = time.perf_counter()
     with lead._doing(f"the feedback session at step {lead.step:,}"):
         sessions = []
+        t1 = time.perf_counter()
         for L in learners:
             with L.on_device():
                 sessions.append(L.session_inputs())
-        if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
-            trained = rm.train_runs(sessions, epochs=lead.r.reward_epochs)
-        else:
-            trained = [None if s is None else rm.train_session(s, L.r.reward_epochs)
-                       for L, s in zip(learners, sessions, strict=True)]
+        lead._timed("feedback_inputs", t1)
+
+        def train() -> list[Any]:
+            if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
+                return rm.train_runs(sessions, epochs=lead.r.reward_epochs)
+            return [None if s is None else rm.train_session(s, L.r.reward_epochs)
+                    for L, s in zip(learners, sessions, strict=True)]
+
+        trained = _train_timed(lead, train)
+        t3 = time.perf_counter()
         for L, t in zip(learners, trained, strict=True):
             with L.on_device():
                 L.session_finish(t)
+        lead._timed("feedback_finish", t3)
     lead._timed("feedback", tc)
     return True
