@@ -120,8 +120,8 @@ def evaluate_runs(learners: list[Any]) -> bool:
     evaluation is not ``--async-eval``'s in-thread one (that one already runs beside the loop). Each
     run's result waits in ``_eval_done`` for its own :meth:`Trainer.evaluate_and_checkpoint`, which
     writes the row where the run alone would. At most :func:`eval_threads` runs evaluate at once; with
-    fewer than two (a 2-core machine, where 20 runs' evaluations side by side took 76 s against 56 s
-    one after another) the runs evaluate one after another as before. Returns whether it ran."""
+    fewer than two (a 2-core machine, whose cores the evaluations' work fills anyway) the runs evaluate
+    one after another as before. Returns whether it ran."""
     width = eval_threads(len(learners))
     if width < 2 or len({L.device for L in learners}) > 1:
         return False
