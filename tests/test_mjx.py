@@ -476,6 +476,7 @@ def test_async_evaluation_beside_the_device_loop_logs_the_same_rows(mjx_run, tmp
 
 
 VMAP_ATOL = 1e-6  # see test_vmapped_chunk_equals_the_lone_program
+ENV_RTOL = 1e-5  # the same test's environments and buffers (a 2-core AMD EPYC: 1.2e-7 in cam_xpos)
 STRUCTURE = ("step", "episodes", "queries", "labels_used")  # what a vmapped seed logs exactly as alone
 
 
@@ -566,7 +567,9 @@ def test_mjx_group_run_equals_the_run_alone(mjx_run, tmp_path, monkeypatch):
 def test_vmapped_chunk_equals_the_lone_program(tmp_path):
     """The device program itself, from a new run's carry: one chunk (the 200 seed steps of random
     actions, then 12 SAC updates, on the entropy reward) of seed 0 alone and as row 0 of a 2-seed
-    vmapped batch. The environments, ring and episode buffers are equal bit for bit; the SAC state
+    vmapped batch. The environments, ring and episode buffers are equal bit for bit on most
+    machines (their integers always are; on a 2-core AMD EPYC, 2026-12-22, camera positions differed in
+    the last bit, 1.2e-7, so their floats are held to ENV_RTOL); the SAC state
     to VMAP_ATOL (measured on this CPU: 2.1e-7; 1.2e-7 on the true reward, a phase no longer run
     here to halve the test's compile time), because under vmap XLA batches the updates' matrix
     products and reductions, which round differently in the last bits. The k-NN reward of the ring
@@ -589,17 +592,24 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
             assert int(row.step) == t.k_steps * t.r.num_envs == t.r.seed_steps
             leaves = zip(jax.tree_util.tree_flatten_with_path(alone)[0],
                          jax.tree_util.tree_flatten_with_path(row)[0], strict=True)
-            worst = 0.0
+            worst, worst_env, off = 0.0, 0.0, []
             for (path, x), (_, y) in leaves:
                 name, x, y = jax.tree_util.keystr(path), np.asarray(x), np.asarray(y)
                 if name.startswith(".sac"):
                     worst = max(worst, float(np.max(np.abs(x - y), initial=0.0)))
                 elif name == ".ring.reward":
                     np.testing.assert_allclose(y, x, rtol=0, atol=reward_rtol * np.abs(x).max())
-                else:
+                elif np.issubdtype(x.dtype, np.floating):  # the physics: equal, or off in the last bits
+                    rel = float(np.max(np.abs(x - y) / np.maximum(np.abs(x), 1.0), initial=0.0))
+                    worst_env = max(worst_env, rel)
+                    if rel:
+                        off.append(f"{name} {rel:.2g}")
+                else:  # steps, counters, indices, flags: exactly
                     np.testing.assert_array_equal(x, y, err_msg=name)
-            print(f"{phase}: vmapped vs alone, largest difference in the SAC state {worst:.2g}")
+            print(f"{phase}: vmapped vs alone, largest difference in the SAC state {worst:.2g}, in the "
+                  f"environments and buffers {worst_env:.2g} ({', '.join(off) or 'none'})")
             assert worst <= sac_atol, (phase, worst)
+            assert worst_env <= ENV_RTOL, (phase, off)
             other = mjx_buffers.seed_of(batch, 1)
             assert not np.allclose(np.asarray(other.ring.obs), np.asarray(row.ring.obs))  # seed 1's own
     finally:
