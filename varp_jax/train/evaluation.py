@@ -27,20 +27,24 @@ class Evaluation:
 
     def evaluate(self) -> dict[str, float]:
         """``eval_episodes`` episodes with the deterministic policy in a separate pool."""
-        self.finish_eval()  # an evaluation in flight (--async-eval) uses the pool: it goes first
-        self.collect_updates()  # no evaluation of a policy whose losses were not checked
-        self._ensure_eval_pool()
-        return self._eval_episodes(self._eval_policy())
+        return self._eval_episodes(self._policy_to_evaluate())
 
     def start_eval(self) -> None:
         """``--async-eval``: start :meth:`evaluate` of the current policy in the evaluation thread; its
         row is written by :meth:`finish_eval` (at a later step, or when a checkpoint or the end needs it)."""
-        self.finish_eval()
-        self.collect_updates()  # the host actor is now the policy of this step
-        self._ensure_eval_pool()
+        policy = self._policy_to_evaluate()
         if self._eval_exec is None:
             self._eval_exec = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"eval-{self.r.run.seed}")
-        self._eval_future = (self.step, self._eval_exec.submit(self._eval_episodes, self._eval_policy()))
+        self._eval_future = (self.step, self._eval_exec.submit(self._eval_episodes, policy))
+
+    def _policy_to_evaluate(self) -> Callable[[np.ndarray], np.ndarray]:
+        """What every evaluation does first: the evaluation in flight (--async-eval, it uses the pool)
+        finished, the last SAC call's losses checked (so the host actor is the policy of this step), the
+        pool made; returns the deterministic policy of this step (:meth:`_eval_policy`)."""
+        self.finish_eval()
+        self.collect_updates()
+        self._ensure_eval_pool()
+        return self._eval_policy()
 
     def finish_eval(self, wait: bool = True) -> None:
         """Write the row of the evaluation in flight (``--async-eval``) once it is done (``wait=False``:
@@ -134,12 +138,7 @@ def evaluate_runs(learners: list[Any]) -> bool:
         return False
     tc = time.perf_counter()
     with lead._doing(f"the evaluations at step {lead.step:,}"):
-        policies = []
-        for L in learners:  # what Evaluation.evaluate does first, run by run
-            L.finish_eval()
-            L.collect_updates()
-            L._ensure_eval_pool()
-            policies.append(L._eval_policy())
+        policies = [L._policy_to_evaluate() for L in learners]  # run by run, as Evaluation.evaluate
         ex = ThreadPoolExecutor(max_workers=width, thread_name_prefix="eval-group")
         try:
             futures = [ex.submit(L._eval_episodes, p) for L, p in zip(learners, policies, strict=True)]

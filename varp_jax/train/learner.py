@@ -147,7 +147,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
         row's figures, ``wall_s`` and ``steps_per_s`` of this process (its steps from ``s0``), and
         ``wall_s_total``, the loop seconds of the whole run over its processes (:meth:`loop_seconds`).
         The ``time_*`` stage timers are this process's."""
-        wall = time.time() - self.loop_t0 if self.loop_t0 is not None else 0.0
+        wall = self.loop_seconds() - self.wall_before
         sps = (self.step - s0) / wall if wall > 0 else 0.0
         return {"steps": self.step, "wall_s": wall, "wall_s_total": self.loop_seconds(), "resumed_at": s0,
                 **self._row(sac_info, sps)}

@@ -77,14 +77,15 @@ class Phases:
         (:meth:`settle_reward` reads their results). A run group trains its runs' reward models in
         one call instead (:func:`feedback_sessions`); the halves are :meth:`session_inputs` and
         :meth:`session_finish`. The timers ``feedback_inputs``, ``feedback_train`` and
-        ``feedback_finish`` split the session's time into these three parts (:func:`_train_timed`)."""
+        ``feedback_finish`` split the session's time into these three parts (:func:`_trained`)."""
         tc = time.perf_counter()
         s = self.session_inputs()
         self._timed("feedback_inputs", tc)
-        epochs = self.r.reward_epochs
-        trained = _train_timed(self, lambda: None if s is None else [rm.train_session(s, epochs)])
         tc = time.perf_counter()
-        self.session_finish(None if trained is None else trained[0])
+        trained = None if s is None else rm.train_session(s, self.r.reward_epochs)
+        _trained(self, tc, [trained])
+        tc = time.perf_counter()
+        self.session_finish(trained)
         self._timed("feedback_finish", tc)
 
     def session_due(self) -> bool:
@@ -249,16 +250,13 @@ class Phases:
         self._refresh_host_actor()
 
 
-def _train_timed(lead: Any, train: Any) -> Any:
-    """``train()`` (the session's reward training, dispatched to the device) timed as
-    ``feedback_train`` up to its results being ready; with ``--async-feedback`` only its dispatch (the
-    training then runs beside the loop)."""
-    tc = time.perf_counter()
-    out = train()
-    if out is not None and not lead.r.run.async_feedback:
-        jax.block_until_ready([t for t in out if t is not None])
+def _trained(lead: Any, tc: float, trained: list[Any]) -> None:
+    """The timer ``feedback_train``: from ``tc`` (the session's reward training dispatched to the device
+    since) until the ``trained`` results (None: a run that trained nothing) are ready; with
+    ``--async-feedback`` only the dispatch (the training then runs beside the loop)."""
+    if not lead.r.run.async_feedback:
+        jax.block_until_ready([t for t in trained if t is not None])
     lead._timed("feedback_train", tc)
-    return out
 
 
 def feedback_sessions(learners: list[Any]) -> bool:
@@ -281,14 +279,13 @@ def feedback_sessions(learners: list[Any]) -> bool:
             with L.on_device():
                 sessions.append(L.session_inputs())
         lead._timed("feedback_inputs", t1)
-
-        def train() -> list[Any]:
-            if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
-                return rm.train_runs(sessions, epochs=lead.r.reward_epochs)
-            return [None if s is None else rm.train_session(s, L.r.reward_epochs)
-                    for L, s in zip(learners, sessions, strict=True)]
-
-        trained = _train_timed(lead, train)
+        t2 = time.perf_counter()
+        if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
+            trained = rm.train_runs(sessions, epochs=lead.r.reward_epochs)
+        else:
+            trained = [None if s is None else rm.train_session(s, L.r.reward_epochs)
+                       for L, s in zip(learners, sessions, strict=True)]
+        _trained(lead, t2, trained)
         t3 = time.perf_counter()
         for L, t in zip(learners, trained, strict=True):
             with L.on_device():
