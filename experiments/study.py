@@ -327,14 +327,46 @@ def steps_reached(run_dir: Path) -> int:
     return max(steps, default=0)
 
 
+PROCESSES_FILE = "study_processes.json"
+"""In a seed's run directory: the provenance of every process that trained it, kept beside the run so
+that a harvest in a later invocation (the results folder reset, or the runner stopped between a run's
+end and its harvest) still records them."""
+
+
+def _merge_processes(*lists: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The processes of ``lists`` in order, each once (an identical record: the same process)."""
+    out, seen = [], set()
+    for lst in lists:
+        for p in lst:
+            key = json.dumps(p, sort_keys=True, default=str)
+            if key not in seen:
+                seen.add(key)
+                out.append(p)
+    return out
+
+
+def _read_processes(path: Path) -> list[dict[str, Any]]:
+    try:
+        got = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    return [p for p in got if isinstance(p, dict)] if isinstance(got, list) else []
+
+
 def harvest(paths: Paths, cell: Cell, seeds: Sequence[int], provenance: dict[str, Any] | None) -> list[str]:
     """Copy each seed's small files into ``results/NAME/CELL/seed<k>/`` and add ``provenance`` (one
-    entry per process that trained it) to that config.json under ``"study"``. Returns a line per seed."""
+    entry per process that trained it) to that config.json under ``"study"``. The entries are kept in
+    the run directory too (:data:`PROCESSES_FILE`), so a later harvest without ``provenance`` still
+    records them. Returns a line per seed."""
     lines = []
     for s in seeds:
         run, dst = paths.run(cell.name, s), paths.result(cell.name, s)
         if not (run / "config.json").exists():
             continue
+        ran = _read_processes(run / PROCESSES_FILE)
+        if provenance is not None:
+            ran = _merge_processes(ran, [provenance])
+            (run / PROCESSES_FILE).write_text(json.dumps(ran, indent=2, default=str))
         if (dst / "summary.json").exists():
             continue  # complete already; never overwritten
         old_study = {}
@@ -350,9 +382,7 @@ def harvest(paths: Paths, cell: Cell, seeds: Sequence[int], provenance: dict[str
             elif (dst / n).exists():
                 (dst / n).unlink()
         conf = json.loads((dst / "config.json").read_text())
-        history = list(old_study.get("processes", []))
-        if provenance is not None:
-            history.append(provenance)
+        history = _merge_processes(old_study.get("processes", []), ran)
         done = (dst / "summary.json").exists()
         conf["study"] = {"cell": cell.name, "seed": s, "status": "done" if done else "partial",
                          "steps_reached": steps_reached(dst), "processes": history}

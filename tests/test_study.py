@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -187,6 +188,12 @@ def test_harvest_partial_and_provenance(tmp_path: Path) -> None:
     info = json.loads((d / "config.json").read_text())["study"]
     assert info["status"] == "done" and [p["returncode"] for p in info["processes"]] == [130, 0]
     assert (d / "summary.json").exists() and not (d / "checkpoints").exists()
+    # the results folder lost (a fresh copy of the tree): a harvest without a process of its own
+    # still records both from the run directory
+    shutil.rmtree(paths.results)
+    assert st.harvest(paths, s.cell("a"), [2], None) == ["seed 2: done at step 1,500"]
+    info = json.loads((d / "config.json").read_text())["study"]
+    assert [p["returncode"] for p in info["processes"]] == [130, 0]
 
 
 @pytest.mark.slow
