@@ -215,6 +215,32 @@ def bench_budget(sizes=(1000, 4000, 8000), t: int = 50, hidden=(64, 64), budget:
     return rows
 
 
+def bench_group(k: int = 4, labelled=(150, 600, 1100), pad: int = 2048, t: int = 50, hidden=(64, 64),
+                epochs: int = 5, repeats: int = 2) -> list[dict]:
+    """A run group's feedback session (``reward_model.train_runs``, the runs vmapped) against one run's
+    (``train``), at ``labelled`` pairs in a device copy padded to ``pad`` pairs (as
+    ``PreferenceBuffer.device_arrays`` pads them: a power of two, at least 1,024), batch 128, ensemble
+    3, ``epochs`` epochs without early stop, the agent term on (``relative``, 0.01). ``ratio``: the
+    group's time over one run's; K identical runs cost at most K times one run."""
+    rows, rng = [], np.random.default_rng(4)
+    cfg = rm.RewardConfig(hidden=tuple(hidden), batch_size=128, epochs=epochs, early_stop_acc=1.01,
+                          lam=0.01, agent_term="relative")
+    for n in labelled:
+        table = rm.as_table(_prefs(rng, pad, t))
+        table = table._replace(weight=(jnp.arange(pad) < n).astype(jnp.float32))
+        pol = rm.Segments(*_prefs(rng, 64, t)[:3])
+        sessions = [rm.RunSession(rm.init(jax.random.key(i), OBS, ACT, cfg), table, n, pol,
+                                  jax.random.key(10 + i), cfg) for i in range(k)]
+        one = lambda s=sessions[0]: jax.block_until_ready(rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
+                                                                    n_valid=s.n_valid)[0].params)
+        grp = lambda ss=sessions: jax.block_until_ready([st.params for st, _ in rm.train_runs(ss)])
+        t1, tk = timeit(one, repeats=repeats), timeit(grp, repeats=repeats)
+        rows.append({"runs": k, "labelled": n, "padded_to": pad, "minibatches": -(-n // 128),
+                     "padded_minibatches": pad // 128, "one_run_s": round(t1, 4), "group_s": round(tk, 4),
+                     "ratio": round(tk / t1, 2)})
+    return rows
+
+
 def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> list[dict]:
     """L_VLM and its gradient norm at init (one member) vs segment length, plain vs normalised."""
     rows, rng = [], np.random.default_rng(2)
@@ -243,7 +269,18 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=None, metavar="N",
                     help="only the session-training study: B-Pref's epochs vs N minibatches a session "
                          "at 1k/4k/8k labels of 50-step segments (64x64 net; 3x256 with --full)")
+    ap.add_argument("--group", type=int, default=None, metavar="K",
+                    help="only a run group's feedback session: K runs' reward training in one vmapped "
+                         "call against one run's, at 150/600/1,100 labelled pairs padded to 2,048")
     args = ap.parse_args()
+    if args.group is not None:
+        hidden = rm.RewardConfig().hidden if args.full else (64, 64)
+        rows = bench_group(k=args.group, hidden=hidden)
+        print_table(rows, f"a run group's reward training per feedback session, hidden {hidden}, "
+                          f"{jax.default_backend()}")
+        write_json("bench_reward_group" + ("_full" if args.full else ""), rows,
+                   config={"hidden": hidden, "ensemble": 3, "batch": 128, "epochs": 5, "T": 50})
+        return
     if args.budget is not None:
         hidden = rm.RewardConfig().hidden if args.full else (64, 64)
         rows = bench_budget(hidden=hidden, budget=args.budget)

@@ -289,3 +289,27 @@ def test_train_runs_vmapped_equals_run_by_run():
     other = sessions[:2] + [dataclasses.replace(sessions[2], cfg=dataclasses.replace(base, batch_size=4))]
     assert rm.why_not_shared(other) == "reward configs differ in more than lam and the agent term"
     assert rm.why_not_shared(sessions[:1]) == "one run"
+
+
+def test_train_runs_does_not_pay_for_padded_minibatches(monkeypatch):
+    """Under ``vmap`` (a run group) a ``cond`` on a batched predicate runs both branches: a session
+    must still take only its own minibatches, not every one of the padded table. 8 labelled pairs of
+    64, batch 8 (1 minibatch of 8 possible), 3 epochs, 2 runs: each traced update of the group runs
+    3 times, as alone."""
+    calls = []
+    real = rm._step
+
+    def counted(state, *a, **k):
+        jax.debug.callback(lambda: calls.append(1))
+        return real(state, *a, **k)
+
+    monkeypatch.setattr(rm, "_step", counted)
+    rng = np.random.default_rng(5)
+    cfg = rm.RewardConfig(hidden=(7, 5), batch_size=8, epochs=3, early_stop_acc=1.01)  # a fresh trace
+    sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, cfg), rm.as_table(_batch(rng, n=64, t=4)), 8,
+                              None, jax.random.key(20 + i), cfg) for i in range(2)]
+    out = rm.train_runs(sessions)
+    jax.block_until_ready([s.params for s, _ in out])
+    assert [int(inf["epochs"]) for _, inf in out] == [3, 3]
+    assert [int(s.step) for s, _ in out] == [3, 3]
+    assert len(calls) in (3, 6), len(calls)  # one callback per loop turn (or per run); 24 or 48 if padded

@@ -203,26 +203,25 @@ def _train_core(state: RewardState, prefs: PrefTable, n_valid: jax.Array, policy
         pol_idx = None if policy is None else jax.random.randint(
             kq, (nb_max, e, m), 0, policy.obs.shape[0])
 
-        def minibatch(state, xs):
-            j, i, w, pi = xs
-            prefs_e = prefs.pairs(i)
-            prefs_e = prefs_e._replace(weight=prefs_e.weight * w[None].astype(prefs_e.weight.dtype))
-            pol_e = None if policy is None else jax.tree.map(lambda x: x[pi], policy)
+        # A while over the session's ``nb`` minibatches, not a scan over all ``nb_max`` with the padded
+        # ones skipped by a cond: under ``vmap`` (a run group, :func:`train_runs`) a cond on a batched
+        # predicate computes both branches, so the scan would pay for every padded minibatch; a
+        # batched while runs until the run with the most minibatches is done (a group's runs share
+        # the schedule, so all have the same ``nb``). Sums are carried instead of stacked.
+        def minibatch(c):
+            state, j, corr, nh, loss, su = c
+            prefs_e = prefs.pairs(idx[j])
+            prefs_e = prefs_e._replace(weight=prefs_e.weight * ok[j][None].astype(prefs_e.weight.dtype))
+            pol_e = None if pol_idx is None else jax.tree.map(lambda x: x[pol_idx[j]], policy)
+            state, mt = _step(state, prefs_e, pol_e, cfg, unl, mix)
+            return (state, j + 1, corr + jnp.sum(mt["correct"]), nh + jnp.sum(mt["n_hard"]),
+                    loss + jnp.sum(mt["loss"]), su + mt["surf"])
 
-            def do(s):
-                s2, mt = _step(s, prefs_e, pol_e, cfg, unl, mix)
-                return s2, (mt["correct"], mt["n_hard"], mt["loss"], mt["surf"])
-
-            def skip(s):
-                zi = jnp.zeros((e,), jnp.int32)
-                return s, (zi, zi, jnp.zeros((e,), jnp.float32), jnp.zeros(4, jnp.float32))
-
-            return jax.lax.cond(j < nb, do, skip, state)
-
-        xs = (jnp.arange(nb_max), idx, ok, pol_idx)
-        state, (corr, nh, loss, su) = jax.lax.scan(minibatch, state, xs)
-        acc = jnp.sum(corr) / jnp.maximum(jnp.sum(nh), 1)
-        return state, key, ep + 1, acc, jnp.sum(loss) / (nb * e), carry[5] + jnp.sum(su, axis=0)
+        zi = jnp.zeros((), jnp.int32)
+        c0 = (state, zi, zi, zi, jnp.zeros((), jnp.float32), jnp.zeros(4, jnp.float32))
+        state, _, corr, nh, loss, su = jax.lax.while_loop(lambda c: c[1] < nb, minibatch, c0)
+        acc = corr / jnp.maximum(nh, 1)
+        return state, key, ep + 1, acc, loss / (nb * e), carry[5] + su
 
     def cond(carry):
         return (carry[2] < epochs) & (carry[3] <= cfg.early_stop_acc)
