@@ -246,7 +246,7 @@ def train(state: RewardState, pref_buffer_arrays: PrefBatch | PrefTable, policy_
           key: jax.Array, cfg: RewardConfig, epochs: int | None = None, n_valid: int | None = None,
           unlabelled: tuple[PrefTable, int] | None = None) -> tuple[RewardState, dict]:
     """B-Pref ``train_reward`` epochs in ONE device call: ``while`` over epochs (stops early when the
-    training accuracy exceeds ``cfg.early_stop_acc``) of a ``scan`` over minibatches of
+    training accuracy exceeds ``cfg.early_stop_acc``) of a ``while`` over the labelled minibatches of
     ``cfg.batch_size`` pairs, each member on its own permutation of the buffer; each minibatch also
     draws ``cfg.agent_num_segments`` policy segments per member for L_agent (``None``: no agent term).
 
