@@ -217,11 +217,12 @@ def bench_budget(sizes=(1000, 4000, 8000), t: int = 50, hidden=(64, 64), budget:
 
 def bench_group(k: int = 4, labelled=(150, 600, 1100), pad: int = 2048, t: int = 50, hidden=(64, 64),
                 epochs: int = 5, repeats: int = 2) -> list[dict]:
-    """A run group's feedback session (``reward_model.train_runs``, the runs vmapped) against one run's
-    (``train``), at ``labelled`` pairs in a device copy padded to ``pad`` pairs (as
-    ``PreferenceBuffer.device_arrays`` pads them: a power of two, at least 1,024), batch 128, ensemble
-    3, ``epochs`` epochs without early stop, the agent term on (``relative``, 0.01). ``ratio``: the
-    group's time over one run's; K identical runs cost at most K times one run."""
+    """A run group's feedback session (``reward_model.train_runs``) against one run's (``train``), at
+    ``labelled`` pairs in a device copy padded to ``pad`` pairs (as ``PreferenceBuffer.device_arrays``
+    pads them: a power of two, at least 1,024), batch 128, ensemble 3, ``epochs`` epochs without early
+    stop, the agent term on (``relative``, 0.01). ``group_s``: the runs vmapped; ``group_in_sequence_s``:
+    mapped one after another in the one call (``batched=False``, a CPU's default). ``ratio`` and
+    ``ratio_in_sequence``: those over one run's time; K identical runs cost at most K times one run."""
     rows, rng = [], np.random.default_rng(4)
     cfg = rm.RewardConfig(hidden=tuple(hidden), batch_size=128, epochs=epochs, early_stop_acc=1.01,
                           lam=0.01, agent_term="relative")
@@ -233,11 +234,49 @@ def bench_group(k: int = 4, labelled=(150, 600, 1100), pad: int = 2048, t: int =
                                   jax.random.key(10 + i), cfg) for i in range(k)]
         one = lambda s=sessions[0]: jax.block_until_ready(rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
                                                                     n_valid=s.n_valid)[0].params)
-        grp = lambda ss=sessions: jax.block_until_ready([st.params for st, _ in rm.train_runs(ss)])
+        grp = lambda ss=sessions, b=True: jax.block_until_ready(
+            [st.params for st, _ in rm.train_runs(ss, batched=b)])
         t1, tk = timeit(one, repeats=repeats), timeit(grp, repeats=repeats)
+        ts = timeit(lambda g=grp: g(b=False), repeats=repeats)
         rows.append({"runs": k, "labelled": n, "padded_to": pad, "minibatches": -(-n // 128),
                      "padded_minibatches": pad // 128, "one_run_s": round(t1, 4), "group_s": round(tk, 4),
-                     "ratio": round(tk / t1, 2)})
+                     "ratio": round(tk / t1, 2), "group_in_sequence_s": round(ts, 4),
+                     "ratio_in_sequence": round(ts / t1, 2)})
+    return rows
+
+
+def bench_group_stop(k: int = 4, labelled: tuple[int, int] = (300, 1000), pad: int = 1024, t: int = 50,
+                     hidden=(64, 64), epochs: int = 50, repeats: int = 1) -> list[dict]:
+    """A run group's feedback session WITH the early stop (97 % training accuracy, at most ``epochs``
+    epochs, as the ``--scale cpu`` sessions; lr 3e-3): half the runs get ``labelled[0]`` pairs with
+    labels a reward can fit (the sign of a feature's segment sum), which stop early; the others
+    ``labelled[1]`` pairs of random labels, which stop late or not at all. Vmapped, every run is
+    computed until the slowest stops; in sequence each stops at its own epoch. One row per mode, with
+    each run's epochs and the time of the same runs trained one after another, each alone."""
+    rng = np.random.default_rng(6)
+    cfg = rm.RewardConfig(hidden=tuple(hidden), batch_size=128, epochs=epochs, early_stop_acc=0.97,
+                          lam=0.01, agent_term="relative", lr=3e-3)
+    pol = rm.Segments(*_prefs(rng, 64, t)[:3])
+    sessions = []
+    for i in range(k):
+        b, n = _prefs(rng, pad, t), labelled[i % 2]
+        if i % 2 == 0:
+            b = b._replace(label=(b.obs_b[..., 0].sum(-1) > b.obs_a[..., 0].sum(-1)).astype(jnp.float32))
+        table = rm.as_table(b)._replace(weight=(jnp.arange(pad) < n).astype(jnp.float32))
+        sessions.append(rm.RunSession(rm.init(jax.random.key(i), OBS, ACT, cfg), table, n, pol,
+                                      jax.random.key(40 + i), cfg))
+    alone = lambda: jax.block_until_ready([rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
+                                                    n_valid=s.n_valid)[0].params for s in sessions])
+    t_alone = timeit(alone, repeats=repeats)
+    rows = []
+    for batched in (True, False):
+        run = lambda b=batched: rm.train_runs(sessions, batched=b)
+        out = run()
+        tk = timeit(lambda r=run: jax.block_until_ready([st.params for st, _ in r()]), repeats=repeats)
+        rows.append({"runs": k, "labelled": [x.n_valid for x in sessions],
+                     "mode": "vmapped" if batched else "in sequence",
+                     "epochs_each": [int(inf["epochs"]) for _, inf in out], "group_s": round(tk, 4),
+                     "runs_alone_s": round(t_alone, 4), "ratio": round(tk / t_alone, 2)})
     return rows
 
 
@@ -270,16 +309,21 @@ def main() -> None:
                     help="only the session-training study: B-Pref's epochs vs N minibatches a session "
                          "at 1k/4k/8k labels of 50-step segments (64x64 net; 3x256 with --full)")
     ap.add_argument("--group", type=int, default=None, metavar="K",
-                    help="only a run group's feedback session: K runs' reward training in one vmapped "
-                         "call against one run's, at 150/600/1,100 labelled pairs padded to 2,048")
+                    help="only a run group's feedback session: K runs' reward training in one call "
+                         "(vmapped, and in sequence) against one run's, at 150/600/1,100 labelled pairs "
+                         "padded to 2,048, then with the early stop")
     args = ap.parse_args()
     if args.group is not None:
         hidden = rm.RewardConfig().hidden if args.full else (64, 64)
         rows = bench_group(k=args.group, hidden=hidden)
         print_table(rows, f"a run group's reward training per feedback session, hidden {hidden}, "
                           f"{jax.default_backend()}")
+        stop = bench_group_stop(k=args.group, hidden=hidden)
+        print_table(stop, "the same with the early stop (97 %, at most 50 epochs; half the runs fit "
+                          "their labels)")
         write_json("bench_reward_group" + ("_full" if args.full else ""), rows,
-                   config={"hidden": hidden, "ensemble": 3, "batch": 128, "epochs": 5, "T": 50})
+                   config={"hidden": hidden, "ensemble": 3, "batch": 128, "epochs": 5, "T": 50},
+                   early_stop=stop)
         return
     if args.budget is not None:
         hidden = rm.RewardConfig().hidden if args.full else (64, 64)

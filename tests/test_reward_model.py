@@ -254,10 +254,12 @@ def test_init_is_jitted_with_the_op_by_op_parameters():
     assert kernel.shape[0] == 3 and not np.array_equal(np.asarray(kernel[0]), np.asarray(kernel[1]))
 
 
-def test_train_runs_vmapped_equals_run_by_run():
-    """A run group's session in one vmapped call (`train_runs`): three runs with their own pairs, keys,
-    lam and form (paper, relative, none) give what each gives trained alone, to float rounding; each
-    run's early stop is its own (the learnable run stops first, the others at their own epochs)."""
+@pytest.mark.parametrize("batched", [True, False], ids=["vmapped", "in-sequence"])
+def test_train_runs_vmapped_equals_run_by_run(batched):
+    """A run group's session in one call (`train_runs`, the runs vmapped or mapped in sequence): three
+    runs with their own pairs, keys, lam and form (paper, relative, none) give what each gives trained
+    alone, to float rounding; each run's early stop is its own (the learnable run stops first, the
+    others at their own epochs)."""
     rng = np.random.default_rng(11)
     base = rm.RewardConfig(hidden=(16, 16), batch_size=8, epochs=25, agent_num_segments=4, lr=3e-3,
                            early_stop_acc=0.9)
@@ -272,7 +274,7 @@ def test_train_runs_vmapped_equals_run_by_run():
         sessions.append(rm.RunSession(rm.init(jax.random.key(i), D, A, c), rm.as_table(b), 24, pol,
                                       jax.random.key(100 + i), c))
     assert rm.why_not_shared(sessions) is None
-    together = rm.train_runs(sessions)
+    together = rm.train_runs(sessions, batched=batched)
     alone = [rm.train(s.state, s.prefs, s.policy, s.key, s.cfg, n_valid=s.n_valid) for s in sessions]
     for (st_g, inf_g), (st_a, inf_a) in zip(together, alone, strict=True):
         assert int(inf_g["epochs"]) == int(inf_a["epochs"]) and int(st_g.step) == int(st_a.step)
@@ -291,11 +293,12 @@ def test_train_runs_vmapped_equals_run_by_run():
     assert rm.why_not_shared(sessions[:1]) == "one run"
 
 
-def test_train_runs_does_not_pay_for_padded_minibatches(monkeypatch):
+@pytest.mark.parametrize("batched", [True, False], ids=["vmapped", "in-sequence"])
+def test_train_runs_does_not_pay_for_padded_minibatches(monkeypatch, batched):
     """Under ``vmap`` (a run group) a ``cond`` on a batched predicate runs both branches: a session
     must still take only its own minibatches, not every one of the padded table. 8 labelled pairs of
     64, batch 8 (1 minibatch of 8 possible), 3 epochs, 2 runs: each traced update of the group runs
-    3 times, as alone."""
+    3 times, as alone (vmapped: 3 loop turns; in sequence: 3 per run)."""
     calls = []
     real = rm._step
 
@@ -308,8 +311,43 @@ def test_train_runs_does_not_pay_for_padded_minibatches(monkeypatch):
     cfg = rm.RewardConfig(hidden=(7, 5), batch_size=8, epochs=3, early_stop_acc=1.01)  # a fresh trace
     sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, cfg), rm.as_table(_batch(rng, n=64, t=4)), 8,
                               None, jax.random.key(20 + i), cfg) for i in range(2)]
-    out = rm.train_runs(sessions)
+    out = rm.train_runs(sessions, batched=batched)
     jax.block_until_ready([s.params for s, _ in out])
     assert [int(inf["epochs"]) for _, inf in out] == [3, 3]
     assert [int(s.step) for s, _ in out] == [3, 3]
-    assert len(calls) in (3, 6), len(calls)  # one callback per loop turn (or per run); 24 or 48 if padded
+    if batched:  # one callback per loop turn (or per run); 24 or 48 if padded
+        assert len(calls) in (3, 6), len(calls)
+    else:  # one per run and turn; 48 if padded
+        assert len(calls) == 6, len(calls)
+
+
+def test_train_runs_in_sequence_stops_each_run_at_its_own_epoch(monkeypatch):
+    """In sequence (``batched=False``, a CPU's default) a run that stops early is not computed on:
+    two runs, one with learnable labels that reaches the early-stop accuracy, the other not; the
+    updates computed are the sum of the runs' own, where vmapped they are the slower run's twice."""
+    rng = np.random.default_rng(8)
+    cfg = rm.RewardConfig(hidden=(16, 16), batch_size=8, epochs=25, lr=3e-3, early_stop_acc=0.9)
+    batches = [_batch(rng, n=32, t=5) for _ in range(2)]
+    b0 = batches[0]
+    batches[0] = b0._replace(label=(b0.obs_b[..., 0].sum(-1) > b0.obs_a[..., 0].sum(-1)).astype(np.float32))
+    sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, cfg), rm.as_table(b), 24, None,
+                              jax.random.key(30 + i), cfg) for i, b in enumerate(batches)]
+    counts = {}
+    real = rm._step
+    for batched in (True, False):
+        calls = []
+
+        def counted(state, *a, _calls=calls, **k):
+            jax.debug.callback(lambda: _calls.append(1))
+            return real(state, *a, **k)
+
+        monkeypatch.setattr(rm, "_step", counted)
+        out = rm.train_runs(sessions, batched=batched)
+        jax.block_until_ready([s.params for s, _ in out])
+        counts[batched] = (len(calls), [int(inf["epochs"]) for _, inf in out])
+    (n_v, ep_v), (n_s, ep_s) = counts[True], counts[False]
+    assert ep_v == ep_s and ep_s[0] < ep_s[1], counts  # the learnable run stops first, in both modes
+    per_epoch = 3  # 24 labelled pairs, batch 8
+    assert n_s == per_epoch * sum(ep_s), counts  # in sequence: each run's own epochs
+    # vmapped: the slower run's turns, one callback each (or one per run and turn)
+    assert n_v in (per_epoch * max(ep_v), 2 * per_epoch * max(ep_v)), counts

@@ -47,7 +47,8 @@ from varp_jax.reward_objective import (
 from varp_jax.reward_objective import _net_from_params as _net_from_params  # for tests of the network
 
 __all__ = ["AGENT_TERMS", "AgentTerm", "PrefBatch", "PrefTable", "REPORT_WINDOW", "RewardConfig",
-           "RewardState", "RunSession", "Segments", "accuracy", "agent_term_value", "as_table", "bf16_net",
+           "RewardState", "RunSession", "Segments", "accuracy", "agent_term_value", "as_table",
+           "batched_by_default", "bf16_net",
            "init", "loss_terms", "make_net", "member_predict", "pad_size", "predict", "pref_probs",
            "segment_returns", "step_rewards", "train", "train_runs", "train_session", "update", "varp_loss",
            "why_not_shared"]
@@ -350,23 +351,39 @@ def why_not_shared(sessions: list[RunSession]) -> str | None:
     return None
 
 
-@partial(jax.jit, static_argnames=("cfg",))
+@partial(jax.jit, static_argnames=("cfg", "batched"))
 def _train_many(states: RewardState, prefs: PrefTable, n_valid: jax.Array, policy: Segments | None,
                 keys: jax.Array, cfg: RewardConfig, epochs: jax.Array, unl_table: PrefTable | None,
-                n_unl: jax.Array | None, lam: jax.Array, form_w: jax.Array) -> tuple[RewardState, dict]:
+                n_unl: jax.Array | None, lam: jax.Array, form_w: jax.Array,
+                batched: bool = True) -> tuple[RewardState, dict]:
     def one(st, pr, nv, po, k, ut, nu, lm, w):
         return _train_core(st, pr, nv, po, k, cfg, epochs, ut, nu, (lm, w))
 
-    return jax.vmap(one)(states, prefs, n_valid, policy, keys, unl_table, n_unl, lam, form_w)
+    args = (states, prefs, n_valid, policy, keys, unl_table, n_unl, lam, form_w)
+    if batched:
+        return jax.vmap(one)(*args)
+    return jax.lax.map(lambda a: one(*a), args)
 
 
-def train_runs(sessions: list[RunSession], epochs: int | None = None) -> list[tuple[RewardState, dict]]:
+def batched_by_default() -> bool:
+    """How :func:`train_runs` trains a group's runs when not told: vmapped (side by side) on an
+    accelerator, one after another inside the one call on a CPU. On a CPU the training is
+    compute-bound, so vmapping saves no arithmetic, and under ``vmap`` every run is computed until the
+    slowest run's early stop; in sequence each run stops at its own epoch."""
+    return jax.default_backend() != "cpu"
+
+
+def train_runs(sessions: list[RunSession], epochs: int | None = None, *,
+               batched: bool | None = None) -> list[tuple[RewardState, dict]]:
     """The feedback sessions of a run group's runs (each as :func:`train` with ``n_valid`` would train
-    it) in ONE device call: :func:`train`'s program vmapped over a leading run axis, each run with its
+    it) in ONE device call: :func:`train`'s program over a leading run axis, each run with its
     own labelled pairs, policy segments, key, ``lam`` and agent-term form (traced: the form as one-hot
-    weights over :data:`AGENT_TERMS`, see :func:`agent_term_value`). Each run's early stop is its own:
-    under ``vmap`` the epoch loop runs until every run has stopped, and a run that stopped keeps its
-    state. A run without an agent term (``policy=None``) gets another run's policy segments at lam 0,
+    weights over :data:`AGENT_TERMS`, see :func:`agent_term_value`). ``batched``: the runs vmapped
+    (side by side), or ``False`` mapped one after another inside the call (``lax.map``); ``None``:
+    :func:`batched_by_default` (vmapped on an accelerator, in sequence on a CPU). Each run's early
+    stop is its own: under ``vmap`` the epoch loop runs until every run has stopped, and a run that
+    stopped keeps its state (but is still computed); in sequence each run's loop ends at its own stop.
+    A run without an agent term (``policy=None``) gets another run's policy segments at lam 0,
     which adds exactly nothing to its loss. Runs that cannot share a call (:func:`why_not_shared`)
     train one after another, as :func:`train`. The results agree with run-by-run training to float
     rounding (the vmapped matrix products round differently in the last bits)."""
@@ -388,6 +405,6 @@ def train_runs(sessions: list[RunSession], epochs: int | None = None) -> list[tu
                                jnp.asarray([s.n_valid for s in sessions]), policy,
                                stack([s.key for s in sessions]), cfg,
                                jnp.asarray(cfg.epochs if epochs is None else epochs), unl_table, n_unl,
-                               lam, form_w)
+                               lam, form_w, batched_by_default() if batched is None else bool(batched))
     return [(jax.tree.map(lambda x, i=i: x[i], states), jax.tree.map(lambda x, i=i: x[i], info))
             for i in range(len(sessions))]
