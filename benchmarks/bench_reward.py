@@ -232,8 +232,7 @@ def bench_group(k: int = 4, labelled=(150, 600, 1100), pad: int = 2048, t: int =
         pol = rm.Segments(*_prefs(rng, 64, t)[:3])
         sessions = [rm.RunSession(rm.init(jax.random.key(i), OBS, ACT, cfg), table, n, pol,
                                   jax.random.key(10 + i), cfg) for i in range(k)]
-        one = lambda s=sessions[0]: jax.block_until_ready(rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
-                                                                    n_valid=s.n_valid)[0].params)
+        one = lambda s=sessions[0]: jax.block_until_ready(rm.train_session(s)[0].params)
         grp = lambda ss=sessions, b=True: jax.block_until_ready(
             [st.params for st, _ in rm.train_runs(ss, batched=b)])
         t1, tk = timeit(one, repeats=repeats), timeit(grp, repeats=repeats)
@@ -265,8 +264,7 @@ def bench_group_stop(k: int = 4, labelled: tuple[int, int] = (300, 1000), pad: i
         table = rm.as_table(b)._replace(weight=(jnp.arange(pad) < n).astype(jnp.float32))
         sessions.append(rm.RunSession(rm.init(jax.random.key(i), OBS, ACT, cfg), table, n, pol,
                                       jax.random.key(40 + i), cfg))
-    alone = lambda: jax.block_until_ready([rm.train(s.state, s.prefs, s.policy, s.key, s.cfg,
-                                                    n_valid=s.n_valid)[0].params for s in sessions])
+    alone = lambda: jax.block_until_ready([rm.train_session(s)[0].params for s in sessions])
     t_alone = timeit(alone, repeats=repeats)
     rows = []
     for batched in (True, False):

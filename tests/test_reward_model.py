@@ -293,20 +293,29 @@ def test_train_runs_vmapped_equals_run_by_run(batched):
     assert rm.why_not_shared(sessions[:1]) == "one run"
 
 
+_STEP = rm._step  # the real update, for the counting wrapper below
+
+
+def _count_steps(monkeypatch) -> list:
+    """Replace ``rm._step`` with a wrapper that appends to the returned list each time a traced update
+    runs (one ``jax.debug.callback`` per run, or per loop turn of a vmapped call)."""
+    calls: list = []
+
+    def counted(state, *a, **k):
+        jax.debug.callback(lambda: calls.append(1))
+        return _STEP(state, *a, **k)
+
+    monkeypatch.setattr(rm, "_step", counted)
+    return calls
+
+
 @pytest.mark.parametrize("batched", [True, False], ids=["vmapped", "in-sequence"])
 def test_train_runs_does_not_pay_for_padded_minibatches(monkeypatch, batched):
     """Under ``vmap`` (a run group) a ``cond`` on a batched predicate runs both branches: a session
     must still take only its own minibatches, not every one of the padded table. 8 labelled pairs of
     64, batch 8 (1 minibatch of 8 possible), 3 epochs, 2 runs: each traced update of the group runs
     3 times, as alone (vmapped: 3 loop turns; in sequence: 3 per run)."""
-    calls = []
-    real = rm._step
-
-    def counted(state, *a, **k):
-        jax.debug.callback(lambda: calls.append(1))
-        return real(state, *a, **k)
-
-    monkeypatch.setattr(rm, "_step", counted)
+    calls = _count_steps(monkeypatch)
     rng = np.random.default_rng(5)
     cfg = rm.RewardConfig(hidden=(7, 5), batch_size=8, epochs=3, early_stop_acc=1.01)  # a fresh trace
     sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, cfg), rm.as_table(_batch(rng, n=64, t=4)), 8,
@@ -333,15 +342,8 @@ def test_train_runs_in_sequence_stops_each_run_at_its_own_epoch(monkeypatch):
     sessions = [rm.RunSession(rm.init(jax.random.key(i), D, A, cfg), rm.as_table(b), 24, None,
                               jax.random.key(30 + i), cfg) for i, b in enumerate(batches)]
     counts = {}
-    real = rm._step
     for batched in (True, False):
-        calls = []
-
-        def counted(state, *a, _calls=calls, **k):
-            jax.debug.callback(lambda: _calls.append(1))
-            return real(state, *a, **k)
-
-        monkeypatch.setattr(rm, "_step", counted)
+        calls = _count_steps(monkeypatch)
         out = rm.train_runs(sessions, batched=batched)
         jax.block_until_ready([s.params for s, _ in out])
         counts[batched] = (len(calls), [int(inf["epochs"]) for _, inf in out])

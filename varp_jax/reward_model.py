@@ -324,9 +324,9 @@ def _shapes(tree: Any) -> Any:
 
 
 def why_not_shared(sessions: list[RunSession]) -> str | None:
-    """Why these runs' sessions cannot train in one vmapped call (None: they can). They must differ
-    only in ``lam`` and the agent term's form, and their arrays must have the same shapes (the same
-    number of padded labelled pairs, policy segments, unlabelled pairs)."""
+    """Why these runs' sessions cannot train in one call of :func:`train_runs` (None: they can). They
+    must differ only in ``lam`` and the agent term's form, and their arrays must have the same shapes
+    (the same number of padded labelled pairs, policy segments, unlabelled pairs)."""
     if len(sessions) < 2:
         return "one run"
     base = lambda c: dataclasses.replace(c, lam=0.0, agent_term="paper")
