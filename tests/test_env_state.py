@@ -166,17 +166,17 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
         snaps = pool.snapshot()
         rows: list[tuple[str, dict]] = []
         log = SimpleNamespace(write=lambda name, row: rows.append((name, row)))
-        L = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2), step=6, log=log)
+        L = SimpleNamespace(resumed=True, env_snaps=None, env_ids=range(2), step=6, log=log)
         np.testing.assert_array_equal(start_episodes([L], pool), fresh)
         assert "episodes in progress at step 6 were reset: the checkpoint holds no environment states" \
             in capsys.readouterr().out
         assert rows.pop() == ("events", {"step": 6, "event": "episodes_reset",
                                          "reason": "the checkpoint holds no environment states"})
-        L._env_snaps = snaps
+        L.env_snaps = snaps
         np.testing.assert_array_equal(start_episodes([L], pool), np.stack([s["env"]["obs"] for s in snaps]))
         assert "restored the 2 episodes in progress at step 6" in capsys.readouterr().out
         assert rows.pop() == ("events", {"step": 6, "event": "episodes_restored", "num_envs": 2})
-        assert L._env_snaps is None  # used once
+        assert L.env_snaps is None  # used once
     # --seeds: a seed whose checkpoint holds states continues its episodes, one without resets only its own
     with EnvPool("walker", 4, seed=5, backend="process", num_workers=2) as pool:
         fresh = pool.reset()
@@ -187,8 +187,8 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
             pool.step(np.full((4, pool.act_dim), -0.3))
         rows.clear()
         logs = [SimpleNamespace(write=lambda name, row, s=s: rows.append((s, name, row))) for s in range(2)]
-        L0 = SimpleNamespace(resumed=True, _env_snaps=snaps[:2], env_ids=range(0, 2), step=12, log=logs[0])
-        L1 = SimpleNamespace(resumed=True, _env_snaps=None, env_ids=range(2, 4), step=12, log=logs[1])
+        L0 = SimpleNamespace(resumed=True, env_snaps=snaps[:2], env_ids=range(0, 2), step=12, log=logs[0])
+        L1 = SimpleNamespace(resumed=True, env_snaps=None, env_ids=range(2, 4), step=12, log=logs[1])
         obs = start_episodes([L0, L1], pool)
         np.testing.assert_array_equal(obs[:2], np.stack([s["env"]["obs"] for s in snaps[:2]]))
         np.testing.assert_array_equal(obs[2:], fresh[2:])
@@ -208,7 +208,7 @@ def test_resume_falls_back_to_reset_without_env_states(capsys: pytest.CaptureFix
             pool.reset([1, 2], indices=[0])
     with EnvPool("nostate-test", 2, seed=0, backend="sync") as pool:
         pool.reset()
-        L = SimpleNamespace(resumed=True, _env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4, log=log)
+        L = SimpleNamespace(resumed=True, env_snaps=[{"env": {}}] * 2, env_ids=range(2), step=4, log=log)
         start_episodes([L], pool)
         assert "were reset: _NoState (nostate) does not implement" in capsys.readouterr().out
         assert rows[-1][1]["event"] == "episodes_reset" and "does not implement" in rows[-1][1]["reason"]

@@ -218,3 +218,35 @@ def test_a_group_evaluates_side_by_side_only_where_cores_allow(monkeypatch):
     for cores, runs, want in ((2, 20, 1), (3, 20, 1), (4, 20, 2), (16, 20, 8), (16, 4, 4), (None, 20, 1)):
         monkeypatch.setattr(evaluation.os, "cpu_count", lambda c=cores: c)
         assert evaluation.eval_threads(runs) == want, (cores, runs)
+
+
+def test_the_loop_steps_a_run_group_a_lone_run_a_group_of_one(tmp_path, monkeypatch):
+    """The loop's unit is a ``RunGroup``: one run alone goes through it as a group of one, and a
+    group's runs (two seeds here) share ONE dict of stage timers, also after a resume (a checkpoint
+    holds no timers), and own disjoint env ranges that cover the shared pool."""
+    from experiments.run import main
+    from varp_jax.train import loop
+
+    groups: list = []
+    real_run = loop.run_group
+    monkeypatch.setattr(loop, "run_group", lambda g: groups.append(g) or real_run(g))
+    cfg = dict(SMALL, steps=400, eval_every=400, checkpoint_every=400, num_envs=2)
+    main(RunConfig(**cfg, out=str(tmp_path / "one")))
+    (one,) = groups
+    assert one.size == 1 and one.lead is one.runs[0] and one.step == 400
+    assert one.timers is one.lead.timers and {"act", "env", "store", "sac"} <= set(one.timers)
+    assert one.env_ids == [range(0, 2)] and one.lead.env_ids == range(0, 2) and one.pool.num_envs == 2
+    for steps, resume in ((400, False), (600, True)):
+        main(RunConfig(**dict(cfg, steps=steps), seeds="0,1", out=str(tmp_path / "two"), resume=resume))
+        g = groups[-1]
+        assert g.size == 2 and g.step == steps and all(L.step == steps for L in g.runs)
+        assert all(L.timers is g.timers for L in g.runs), "the runs' timers parted from the group's"
+        assert g.env_ids == [range(0, 2), range(2, 4)] and [L.env_ids for L in g.runs] == g.env_ids
+        owned = [i for ids in g.env_ids for i in ids]
+        assert sorted(owned) == list(range(g.pool.num_envs)) and len(set(owned)) == len(owned)
+    assert len(groups) == 3 and [r.run.seed for r in (L.r for L in groups[-1].runs)] == [0, 1]
+    assert "resumed" in [row["event"] for row in _rows(tmp_path / "two" / "s1", "events.jsonl")]
+    # every run's last row carries the shared timers
+    for s in (0, 1):
+        last = _rows(tmp_path / "two" / f"s{s}", "metrics.jsonl")[-1]
+        assert last["step"] == 600 and last["time_sac"] > 0

@@ -200,7 +200,7 @@ def record_sessions(mp: pytest.MonkeyPatch) -> dict:
     """Spy on MJX trainers (per run directory): the call-end step each stored episode arrived at and
     its length, and each feedback session's step and its new pairs' episode ids."""
     log: dict = {}
-    real_pull, real_in = mjx_loop.MJXTrainer._pull_episodes, mjx_loop.MJXTrainer.session_inputs
+    real_pull, real_in = mjx_loop.MJXTrainer.pull_episodes, mjx_loop.MJXTrainer.session_inputs
 
     def mine(t) -> dict:  # by run directory name ("s0"), and by "<variant>/s0" for a group's runs
         d = log.setdefault(f"{t.out.parent.name}/{t.out.name}", {"arrived": {}, "length": {}, "sessions": []})
@@ -223,7 +223,7 @@ def record_sessions(mp: pytest.MonkeyPatch) -> dict:
         mine(self)["sessions"].append((self.step, eps))
         return out
 
-    mp.setattr(mjx_loop.MJXTrainer, "_pull_episodes", pull)
+    mp.setattr(mjx_loop.MJXTrainer, "pull_episodes", pull)
     mp.setattr(mjx_loop.MJXTrainer, "session_inputs", inputs)
     return log
 
@@ -581,7 +581,7 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
     try:
         t = ts[0]
         kw = dict(k_steps=t.k_steps, n_updates=t.n_updates, seed_steps=t.r.seed_steps, cfg=t.r.sac,
-                  predict=t._predict_static, n_fresh=t.n_fresh)
+                  predict=t.predict_static, n_fresh=t.n_fresh)
         copy = lambda c: jax.tree.map(jnp.copy, c)
         one = jnp.asarray(1, jnp.int32)
         for phase, sac_atol, reward_rtol in (("entropy", VMAP_ATOL, 1e-3),):

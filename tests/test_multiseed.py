@@ -70,18 +70,18 @@ os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_dump_t
 import jax
 from varp_jax.train import loop, seeds
 calls, placed = [], []
-orig_update, orig_run = seeds.update_on_devices, loop.run_learners
+orig_update, orig_run = seeds.update_on_devices, loop.run_group
 def spy_update(states, datas, keys, devices, cfg, k):
     calls.append([sorted({d.id for x in jax.tree.leaves((st, dt)) for d in x.devices()})
                   for st, dt in zip(states, datas)])
     return orig_update(states, datas, keys, devices, cfg, k)
-def spy_run(learners, pool):
-    res = orig_run(learners, pool)
-    for L in learners:  # everything of a seed on its own device after the run, feedback included
+def spy_run(group):
+    res = orig_run(group)
+    for L in group.runs:  # everything of a seed on its own device after the run, feedback included
         arrays = jax.tree.leaves((L.sac_state, L.reward_state, L.key, L.replay._dev))
         placed.append((L.device.id, sorted({d.id for x in arrays for d in x.devices()})))
     return res
-seeds.update_on_devices, loop.run_learners = spy_update, spy_run
+seeds.update_on_devices, loop.run_group = spy_update, spy_run
 from experiments.run import main
 from varp_jax.config import RunConfig
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Which reward SAC learns from, step by step (``Trainer._phase_reward``)."""
+"""Which reward SAC learns from, step by step (``Trainer.reward_phase``)."""
 
 from types import SimpleNamespace as NS
 
@@ -11,7 +11,7 @@ def _trainer(step: int, sessions: int, max_feedback: int = 10, pref_based: bool 
 
 
 def phase(t: NS) -> str:
-    return Trainer._phase_reward(t)
+    return Trainer.reward_phase(t)
 
 
 def test_sac_learns_from_the_true_reward():

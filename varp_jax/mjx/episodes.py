@@ -31,7 +31,7 @@ class EpisodeReader:
         mujoco.mj_forward(env.mj_model, env.mj_data)
         return env.render(), env.camera()
 
-    def _pull_episodes(self) -> None:
+    def pull_episodes(self) -> None:
         """After a device call: the whole episodes the recorded environments finished in it go to
         the episode store in the order they ended (with the torso path, and the final frame when the
         labeller needs images), and their returns to the logged ones. A first episode cut short by

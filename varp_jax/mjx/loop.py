@@ -22,8 +22,10 @@ end together (calls end at episode boundaries or inside an episode).
 ``--seeds``: :class:`MJXSeedsTrainer` runs the seeds' loops as one vmapped program
 (:data:`~varp_jax.mjx.buffers.SEED_AXES`). The run directory, ``metrics.jsonl``/``eval.jsonl``,
 TensorBoard events, ``labels.jsonl`` and the checkpoints are those of the CPU backend
-(:class:`varp_jax.train.Trainer` and its phases are reused for everything but collection; the start,
-stop and resume of a run are :mod:`varp_jax.train.loop`'s).
+(:class:`varp_jax.train.Trainer` and its phases are reused for everything but collection). The loop
+steps a :class:`~varp_jax.train.loop.RunGroup` of its trainers, as the CPU loop does (one run alone
+is a group of one; no shared pool): the group's resume, stage timers (one dict for every run), signal
+handling, summaries and closing are those of :mod:`varp_jax.train.loop`.
 
 Here: the trainer and its loop. The device state (ring, episode buffers, carry, stacked seeds) is
 :mod:`varp_jax.mjx.buffers`, the device programs :mod:`varp_jax.mjx.chunks`, the reading of finished
@@ -47,8 +49,8 @@ from varp_jax.mjx.chunks import eval_rollout, run_chunks
 from varp_jax.mjx.envs import make_mjx_task, max_resets, set_state, stagger_offsets
 from varp_jax.mjx.episodes import EpisodeReader
 from varp_jax.run_io import GracefulStop, NonFiniteError
-from varp_jax.train import loop as cpu_loop
 from varp_jax.train.learner import Trainer
+from varp_jax.train.loop import RunGroup
 from varp_jax.train.phases import feedback_sessions
 from varp_jax.train.progress import progress_bar
 from varp_jax.train.seeds import act_deterministic, host_device
@@ -69,7 +71,7 @@ class _RingReplay:
         self.t = trainer
 
     def relabel(self, reward_fn: Partial) -> None:
-        ring = relabel_ring(self.t._part("ring"), reward_fn.args[0], self.t._predict_static)
+        ring = relabel_ring(self.t._part("ring"), reward_fn.args[0], self.t.predict_static)
         # a copy: the carry is donated to the next device call, the trainer's reward state is not
         params = jax.tree.map(jnp.copy, reward_fn.args[0])
         self.t._set_part("ring", ring)
@@ -115,8 +117,9 @@ class MJXTrainer(EpisodeReader, Trainer):
         self.key, k1, k2, k3 = jax.random.split(self.key, 4)
         self.reward_state = rm.init(k2, d, a, r.reward)
         net = r.reward.net
-        # one object per network, so jit's cache (keyed on it) is shared by trainers in a process
-        self._predict_static = _PREDICT if net is None else Partial(rm.predict, net=net)
+        # the reward model's prediction the device loop calls: one object per network, so jit's cache
+        # (keyed on it) is shared by trainers in a process
+        self.predict_static = _PREDICT if net is None else Partial(rm.predict, net=net)
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
         # staggered (the default): every environment's episodes are recorded for the episode store,
         # which keeps B-Pref's 100; aligned: the first 64 (they all end together), and the store
@@ -126,7 +129,7 @@ class MJXTrainer(EpisodeReader, Trainer):
         self.offsets = stagger_offsets(B, T) if self.stagger else np.zeros(B, np.int32)
         self.n_fresh = max_resets(self.offsets, self.k_steps, T) if self.stagger else 0
         self.m_eps = B if self.stagger else min(B, 64)
-        self._device = jax.devices()[0]
+        self.carry_device = jax.devices()[0]  # where the carry lives and the device calls run
         self._batch: _SeedBatch | None = None  # set when this trainer is one seed of a vmapped batch
         self._seed_index = 0
         self._carry: Carry | None = init_carry(
@@ -230,7 +233,7 @@ class MJXTrainer(EpisodeReader, Trainer):
         one jitted MJX rollout of ``eval_episodes`` environments."""
         if self.r.run.mjx_eval == "host":
             return super().evaluate()
-        ret = eval_rollout(self.task, self.sac_state, self._split(), self.r.run.eval_episodes)
+        ret = eval_rollout(self.task, self.sac_state, self.next_key(), self.r.run.eval_episodes)
         return {"eval_return": float(jnp.mean(ret))}
 
     def _eval_policy(self) -> Any:
@@ -243,10 +246,10 @@ class MJXTrainer(EpisodeReader, Trainer):
         return lambda obs: np.asarray(act_deterministic(params, obs, spec))
 
     # ------------------------------------------------------------------ main loop
-    def _run(self) -> dict[str, Any]:
-        return run_mjx([self])[0]
+    def _run(self, group: RunGroup) -> dict[str, Any]:
+        return run_mjx(group)[0]
 
-    def _chunks_now(self, events: list[int]) -> int:
+    def chunks_now(self, events: list[int]) -> int:
         """How many chunks the next device call runs: up to the next event (log, evaluation,
         checkpoint, feedback session, end of the unsupervised phase, end of the run) and at most one
         episode (aligned: to the episodes' end), so no environment finishes twice in a call."""
@@ -268,49 +271,46 @@ class MJXTrainer(EpisodeReader, Trainer):
         super().close()
 
 
-def run_mjx(learners: list[MJXTrainer]) -> list[dict[str, Any]]:
-    """Train one MJX run, or several seeds of one configuration as one vmapped program (their carries
-    stacked, :func:`stack_seeds`; one run directory each, the host side of each seed as a lone run's).
-    The seeds resume together: their checkpoints must be at one step."""
-    lead = learners[0]
-    r = lead.r
-    cpu_loop.resume_together(learners)
+def run_mjx(group: RunGroup) -> list[dict[str, Any]]:
+    """Train the MJX runs of ``group`` (no pool): one run, or several seeds of one configuration as
+    one vmapped program (their carries stacked, :func:`stack_seeds`; one run directory each, the host
+    side of each seed as a lone run's). The seeds resume together: their checkpoints must be at one
+    step. Returns each run's summary."""
+    r = group.r
+    group.resume()
     batch = None
-    if len(learners) > 1:
-        batch = _SeedBatch([L.carry for L in learners])
-        for i, L in enumerate(learners):
+    if group.size > 1:
+        batch = _SeedBatch([L.carry for L in group.runs])
+        for i, L in enumerate(group.runs):
             L.attach(batch, i)
-    t0, s0 = time.time(), lead.step
-    for L in learners:
-        L.loop_t0 = t0
+    t0, s0 = group.start_clock()
     bar = progress_bar(r.steps, s0, r.run.progress)
-    info: list[dict[str, float]] = [{} for _ in learners]
+    info: list[dict[str, float]] = [{} for _ in group.runs]
     try:
-        with GracefulStop(lead.resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint after the call in
-            for L in learners:  # flight, then stop
-                L._stop = stop
-            info = _mjx_loop(learners, batch, t0, s0, bar, stop)
+        with GracefulStop(group.lead.resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint after the call
+            group.handle_signals(stop)  # in flight, then stop
+            info = _mjx_loop(group, batch, t0, s0, bar, stop)
     finally:
         bar.close()
-    return [L.summary(i, s0) for L, i in zip(learners, info, strict=True)]
+    return group.summaries(s0, info)
 
 
-def _mjx_loop(learners: list[MJXTrainer], batch: _SeedBatch | None, t0: float, s0: int, bar: Any,
+def _mjx_loop(group: RunGroup, batch: _SeedBatch | None, t0: float, s0: int, bar: Any,
               stop: GracefulStop) -> list[dict[str, float]]:
-    lead = learners[0]
+    lead, runs = group.lead, group.runs
     r = lead.r
     per_chunk = r.num_envs * lead.k_steps
     events = [r.run.log_every, r.eval_every, r.checkpoint_every]
-    info: list[dict[str, float]] = [{} for _ in learners]
+    info: list[dict[str, float]] = [{} for _ in runs]
     first = True  # this process's first run_chunks call: it compiles, unless the cache has it
     while lead.step < r.steps:
-        plans = {L._chunks_now(events) for L in learners}
-        phases = {L._phase_reward() for L in learners}
+        plans = {L.chunks_now(events) for L in runs}
+        phases = {L.reward_phase() for L in runs}
         if len(plans) != 1 or len(phases) != 1:  # the seeds share one schedule: they cannot part
             raise RuntimeError(f"the seeds' device calls differ at step {lead.step:,}: {plans}, {phases}")
         n = plans.pop()
         if first:
-            seeds = f", {len(learners)} seeds vmapped" if batch is not None else ""
+            seeds = f", {len(runs)} seeds vmapped" if batch is not None else ""
             print(f"first MJX device call at step {lead.step:,}: compiling the loop unless the "
                   f"compilation cache has it ({r.num_envs} envs{seeds}, {n} chunks of {lead.k_steps} steps)",
                   flush=True)
@@ -318,43 +318,41 @@ def _mjx_loop(learners: list[MJXTrainer], batch: _SeedBatch | None, t0: float, s
         # every leaf committed to the device: a carry mixing committed leaves (restored, or set by
         # the host between calls) with uncommitted ones is a new signature to jit and recompiles
         kw = dict(k_steps=lead.k_steps, n_updates=lead.n_updates, seed_steps=r.seed_steps,
-                  phase=phases.pop(), cfg=r.sac, predict=lead._predict_static if lead.pref_based else None,
+                  phase=phases.pop(), cfg=r.sac, predict=lead.predict_static if lead.pref_based else None,
                   n_fresh=lead.n_fresh)
-        with lead._doing(f"the device call for steps {lead.step:,} to {lead.step + n * per_chunk:,}"):
+        with group.doing(f"the device call for steps {lead.step:,} to {lead.step + n * per_chunk:,}"):
             if batch is None:
-                lead.carry = jax.device_put(lead.carry, lead._device)
+                lead.carry = jax.device_put(lead.carry, lead.carry_device)
                 lead.carry, m = run_chunks(lead.task, lead.carry, jnp.asarray(n, jnp.int32), **kw)
                 ms = [jax.device_get(m)]
             else:
-                batch.carry = jax.device_put(batch.carry, lead._device)
+                batch.carry = jax.device_put(batch.carry, lead.carry_device)
                 batch.carry, m = run_chunks(lead.task, batch.carry, jnp.asarray(n, jnp.int32), seeds=True,
                                             **kw)
                 m = jax.device_get(m)
-                ms = [jax.tree.map(lambda x, i=i: x[i], m) for i in range(len(learners))]
-        sec = lead._timed("device_loop", tc)
+                ms = [jax.tree.map(lambda x, i=i: x[i], m) for i in range(len(runs))]
+        sec = group.timed("device_loop", tc)
         prev = lead.step
-        for L, m_i, k in zip(learners, ms, range(len(learners)), strict=True):
-            if L is not lead:
-                L.timers = lead.timers
+        for L, m_i, k in zip(runs, ms, range(len(runs)), strict=True):
             L.step = prev + n * per_chunk
             if first:
                 L.log.write("events", {"step": L.step, "event": "first_device_call",
                                        "seconds": round(sec, 2)})
             tc = time.perf_counter()
-            L._pull_episodes()
-            L._timed("episodes", tc)
+            L.pull_episodes()
+            group.timed("episodes", tc)
             info[k] = {key: float(v) for key, v in m_i._asdict().items()}
             if not all(np.isfinite(v) for v in info[k].values()):
                 raise NonFiniteError(f"SAC loss is not finite at step {L.step} ({L.out}): {info[k]}")
         if first:
             first = False
             print(f"first MJX device call done in {sec:.1f} s (compilation and "
-                  f"{n * per_chunk * len(learners):,} env steps)", flush=True)
+                  f"{n * per_chunk * len(runs):,} env steps)", flush=True)
         bar.update(lead.step - prev)
-        feedback_sessions(learners)  # a group's runs: their reward models trained in one call
-        for L, i in zip(learners, info, strict=True):
+        feedback_sessions(runs)  # a group's runs: their reward models trained in one call
+        for L, i in zip(runs, info, strict=True):
             L.after_step(i, t0, s0, bar if L is lead else None, prev=prev)
-        cpu_loop.stop_if_asked(learners, stop)
+        group.stop_if_asked(stop)
     return info
 
 
@@ -374,4 +372,5 @@ class MJXSeedsTrainer:
             raise
 
     def run(self) -> list[dict[str, Any]]:
-        return cpu_loop.run_then_close(self.learners, lambda: run_mjx(self.learners))
+        group = RunGroup(self.learners)
+        return group.run_then_close(lambda: run_mjx(group))

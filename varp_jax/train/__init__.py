@@ -15,9 +15,11 @@ One idea a module, each importing only those above it in this list (settings tra
   :mod:`~varp_jax.train.checkpointing`: one seed's phases (feedback session, reward update, relabel,
   SAC losses), evaluations, checkpoints;
 * :mod:`~varp_jax.train.loop`: the step loop (:func:`~varp_jax.train.loop.step_loop`, Algorithm 1's
-  steps in order) for one or several seeds sharing a pool;
-* :mod:`~varp_jax.train.learner`: :class:`Trainer` (one seed, built from the parts above) and
-  :class:`MultiSeedTrainer`.
+  steps in order) of a :class:`~varp_jax.train.loop.RunGroup`, the runs one process trains together
+  (their shared pool, one dict of stage timers, each run's envs in the pool); one run alone is a
+  group of one;
+* :mod:`~varp_jax.train.learner`: :class:`Trainer` (one run, built from the parts above; the public
+  methods the loop calls) and :class:`MultiSeedTrainer` (several seeds as one group).
 
 The names below are this package's public face (``from varp_jax.train import resolve, Trainer``).
 """

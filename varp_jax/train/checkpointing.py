@@ -59,7 +59,7 @@ class Checkpointing:
         self.sac_state, self.reward_state, self.key = jax_state["sac"], jax_state["reward"], jax_state["key"]
         self.replay.load_state_dict(host["replay"])
         self._load_host_side(host)
-        self._env_snaps = host.get("envs")  # absent in checkpoints written before they were saved
+        self.env_snaps = host.get("envs")  # absent in checkpoints written before they were saved
         self.pending = int(host.get("pending", 0))
         if self.r.host_actor:
             if host.get("act_key") is not None:  # absent when the run was written without the host actor

@@ -69,7 +69,7 @@ class Evaluation:
         if self.r.host_actor:  # collect_updates brought it up to date
             params, spec = self.actor_host, self.sac_state.actor_spec
             return lambda obs: np.asarray(act_deterministic(params, obs, spec))
-        return lambda obs: np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self._split(),
+        return lambda obs: np.asarray(sac.act(self.sac_state, jnp.asarray(obs), self.next_key(),
                                               deterministic=True))
 
     def _eval_episodes(self, policy: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:

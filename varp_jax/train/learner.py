@@ -1,8 +1,18 @@
-"""One seed's learner, :class:`Trainer`: its state (agent, reward model, replay buffer, preference
+"""One run's learner, :class:`Trainer`: its state (agent, reward model, replay buffer, preference
 data, schedule, logs), put together from its parts -- :class:`~varp_jax.train.phases.Phases`
 (Algorithm 1's steps besides the environment steps), :class:`~varp_jax.train.evaluation.Evaluation`,
-:class:`~varp_jax.train.checkpointing.Checkpointing` -- and what is due after each step. Several seeds
-in one process: :class:`MultiSeedTrainer`. The step loop itself is :mod:`varp_jax.train.loop`."""
+:class:`~varp_jax.train.checkpointing.Checkpointing` -- and what is due after each step.
+
+The step loop itself is :mod:`varp_jax.train.loop`: it steps a
+:class:`~varp_jax.train.loop.RunGroup`, the runs one process trains together, and a run alone is a
+group of one (:meth:`Trainer.run`). The loop uses only the trainer's public methods:
+:meth:`~varp_jax.train.phases.Phases.sac_data` (what SAC learns from now, after
+:meth:`~varp_jax.train.phases.Phases.reward_phase`'s relabel),
+:meth:`~varp_jax.train.phases.Phases.sac_updated` and
+:meth:`~varp_jax.train.phases.Phases.collect_updates` (a SAC call's state and its checked losses),
+:meth:`Trainer.next_key`, :meth:`~varp_jax.train.phases.Phases.end_episode`, :meth:`Trainer.after_step`,
+:meth:`Trainer.set_signal_handler`, and the checkpoint, evaluation and summary methods. Several seeds
+in one process: :class:`MultiSeedTrainer`."""
 
 from __future__ import annotations
 
@@ -22,7 +32,7 @@ from varp_jax.envs.pool import EnvPool
 from varp_jax.labelling import factory as labelling
 from varp_jax.preferences import EpisodeStore, FeedbackSchedule, PreferenceBuffer
 from varp_jax.replay import ReplayBuffer
-from varp_jax.run_io import Checkpointer, GracefulStop, MetricsLog, RunInterrupted
+from varp_jax.run_io import Checkpointer, GracefulStop, MetricsLog
 from varp_jax.train import loop, seeds
 from varp_jax.train.checkpointing import Checkpointing
 from varp_jax.train.evaluation import Evaluation
@@ -69,10 +79,11 @@ class Trainer(Phases, Evaluation, Checkpointing):
             self.reward_state = rm.init(k2, d, a, r.reward)
         self.replay = ReplayBuffer(d, a, capacity=min(1_000_000, max(r.steps, 1000)))
         self._init_host_side(labeller)
-        # the training envs this run owns in ``pool`` (set by run_learners), the snapshots of their
-        # episodes in progress that a checkpoint held, and the pool steps collected since the last SAC call
+        # the training envs this run owns in ``pool`` (set by its RunGroup), the snapshots of their
+        # episodes in progress that a checkpoint held (until the loop restores them, then None), and
+        # the pool steps collected since the last SAC call
         self.env_ids: range | None = None
-        self._env_snaps: list[dict[str, Any]] | None = None
+        self.env_snaps: list[dict[str, Any]] | None = None
         self._env_snap_error: str | None = None
         self.pending = 0
         self.resumed = False  # set by maybe_resume: whether a checkpoint was loaded
@@ -116,6 +127,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
         self._eval_owed: int | None = None  # --async-eval: a step evaluated after its checkpoint
         self._eval_done: tuple[int, dict[str, float]] | None = None  # a group's evaluation of this step
         self._stop: GracefulStop | None = None  # the running loop's signal handler (names long work)
+        # the stage timers of this process (not in checkpoints); a RunGroup makes its runs share one dict
         self.timers: dict[str, float] = {}
         self.wall_before = 0.0  # loop seconds of the processes before this one (a resumed run's checkpoint)
         self.loop_t0: float | None = None  # when this process's step loop began (time.time())
@@ -152,24 +164,27 @@ class Trainer(Phases, Evaluation, Checkpointing):
         return {"steps": self.step, "wall_s": wall, "wall_s_total": self.loop_seconds(), "resumed_at": s0,
                 **self._row(sac_info, sps)}
 
-    def _split(self) -> jax.Array:
+    def next_key(self) -> jax.Array:
+        """A fresh key from this run's key stream (``key, k = split(key)``; returns ``k``)."""
         self.key, k = jax.random.split(self.key)
         return k
 
-    def run(self) -> dict[str, Any]:
-        """Train to ``steps``; the environment pools, logs and labeller are closed however it ends
-        (also on :class:`NonFiniteError` or Ctrl-C, so no worker processes are left behind)."""
-        try:
-            return self._run()
-        except KeyboardInterrupt as e:
-            if not isinstance(e, RunInterrupted):  # stopped at once: no waiting for an evaluation
-                self.abandon_eval()
-            raise
-        finally:
-            self.close()
+    def set_signal_handler(self, stop: GracefulStop | None) -> None:
+        """The running loop's signal handler (``None``: none): a first SIGINT/SIGTERM's message names
+        the long work under way (``GracefulStop.doing``)."""
+        self._stop = stop
 
-    def _run(self) -> dict[str, Any]:
-        return loop.run_learners([self], self.pool)[0]
+    def run(self) -> dict[str, Any]:
+        """Train to ``steps``, as a :class:`~varp_jax.train.loop.RunGroup` of one; the environment
+        pools, logs and labeller are closed however it ends (also on :class:`NonFiniteError` or Ctrl-C,
+        so no worker processes are left behind; see
+        :meth:`~varp_jax.train.loop.RunGroup.run_then_close`)."""
+        group = loop.RunGroup([self], self.pool)
+        return group.run_then_close(lambda: self._run(group))
+
+    def _run(self, group: loop.RunGroup) -> dict[str, Any]:
+        """This run's loop (``group``: this run alone); the MJX trainer runs its own."""
+        return loop.run_group(group)[0]
 
     def close(self) -> None:
         """Close the pools, the TensorBoard writer and the labeller (idempotent)."""
@@ -304,5 +319,7 @@ class MultiSeedTrainer:
         self.learners = [Trainer(r, pool=self.pool, device=dev) for r, dev in zip(rs, devices, strict=True)]
 
     def run(self) -> list[dict[str, Any]]:
-        return loop.run_then_close(self.learners, lambda: loop.run_learners(self.learners, self.pool),
-                                   also=self.pool.close)
+        """Train every seed to ``steps`` as one :class:`~varp_jax.train.loop.RunGroup`; the learners and
+        the shared pool are closed however it ends."""
+        group = loop.RunGroup(self.learners, self.pool)
+        return group.run_then_close(lambda: loop.run_group(group), also=self.pool.close)

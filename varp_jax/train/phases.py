@@ -40,7 +40,7 @@ def _entropy_reward(full_obs: jax.Array, scale: jax.Array, obs: jax.Array, act: 
 class Phases:
     """Algorithm 1's phases of one seed (see the module doc)."""
 
-    def _phase_reward(self) -> str:
+    def reward_phase(self) -> str:
         """Which reward SAC learns from now: ``true`` (SAC), ``entropy`` (PEBBLE's unsupervised
         phase) or ``learned``. The unsupervised phase lasts the seed and unsupervised steps, and after
         them until the first feedback session: that session waits for finished episodes (walker's
@@ -54,13 +54,26 @@ class Phases:
             return "entropy"
         return "learned"
 
-    def _relabel_entropy(self) -> None:
+    def relabel_entropy(self) -> None:
+        """PEBBLE's unsupervised phase: the replay buffer's rewards <- the state entropy of each
+        transition's next state, against a sample of up to 10,000 stored states."""
         n = self.replay.size
         idx = self.rng.choice(n, size=min(n, 10_000), replace=False)
         full = jnp.asarray(self.replay.get(idx)["next_obs"])
         sample = knn_distance(full[:2048], full, k=5)
         scale = jnp.maximum(jnp.std(sample), 1e-8)
         self.replay.relabel(Partial(_entropy_reward, full, scale))
+
+    def sac_data(self) -> sac.ReplayData:
+        """What SAC learns from now: the replay buffer with its rewards brought up to date for
+        :meth:`reward_phase` (``entropy``: relabelled with the state entropy; ``learned``: ``r_hat(s, a)``
+        for the transitions added since the last update; ``true``: the environment's reward)."""
+        phase = self.reward_phase()
+        if phase == "entropy":
+            self.relabel_entropy()
+        elif phase == "learned":  # the transitions added since the last update get r_hat(s, a)
+            self.replay.label_new(Partial(self._predict, self.reward_state.params))
+        return self.replay.data(use_true_reward=not self.pref_based)
 
     def _images(self, extras: dict[str, Any]) -> np.ndarray | None:
         if self.r.images is None or extras.get("frame") is None:
@@ -133,7 +146,7 @@ class Phases:
         pairs_dev, n_pairs = self.prefs.device_arrays()
         if policy is not None:
             policy = rm.Segments(*(jnp.asarray(x) for x in policy))
-        return rm.RunSession(self.reward_state, pairs_dev, int(n_pairs), policy, self._split(), r.reward,
+        return rm.RunSession(self.reward_state, pairs_dev, int(n_pairs), policy, self.next_key(), r.reward,
                              unlabelled)
 
     def session_finish(self, trained: tuple[rm.RewardState, dict] | None) -> None:
@@ -185,7 +198,7 @@ class Phases:
         return True
 
     def _reset_critic(self) -> None:
-        fresh = sac.init(self._split(), self.obs_dim, self.act_dim, self.r.sac)
+        fresh = sac.init(self.next_key(), self.obs_dim, self.act_dim, self.r.sac)
         self.sac_state = self.sac_state.replace(critic_params=fresh.critic_params,
                                                 target_critic_params=fresh.target_critic_params,
                                                 critic_opt=fresh.critic_opt)
@@ -218,7 +231,9 @@ class Phases:
             out[name] = 1.0 - mis if name == "reward_acc_heldout" else mis
         return out
 
-    def _end_episode(self, rec) -> None:
+    def end_episode(self, rec) -> None:
+        """A finished training episode ``rec`` (an :class:`~varp_jax.envs.base.EpisodeRecord`): to the
+        episode store (with its path, final frame and camera), and its returns to the recent ones."""
         extras = {"track": rec.track}
         if rec.frame is not None:
             extras.update(frame=rec.frame, camera=rec.camera)
@@ -236,6 +251,12 @@ class Phases:
             # a copy even where the host IS the default device: SAC calls donate their state
             self.actor_host = jax.device_put(self.sac_state.actor_params, host_device(), may_alias=False)
             self.actor_host_step = int(self.sac_state.step)  # the SAC updates the host actor has seen
+
+    def sac_updated(self, state: sac.SACState, metrics: Any) -> None:
+        """A SAC call was dispatched: ``state`` is the new SAC state, ``metrics`` its losses, still on
+        the device until :meth:`collect_updates` checks them."""
+        self.sac_state = state
+        self._sac_pending = metrics
 
     def collect_updates(self) -> None:
         """Wait for the SAC call still on the device (if any), check its losses (a non-finite one
