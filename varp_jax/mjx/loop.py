@@ -289,14 +289,14 @@ def run_mjx(group: RunGroup) -> list[dict[str, Any]]:
     try:
         with GracefulStop(group.lead.resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint after the call
             group.handle_signals(stop)  # in flight, then stop
-            info = _mjx_loop(group, batch, t0, s0, bar, stop)
+            info = _mjx_loop(group, batch, t0, s0, bar)
     finally:
         bar.close()
     return group.summaries(s0, info)
 
 
-def _mjx_loop(group: RunGroup, batch: _SeedBatch | None, t0: float, s0: int, bar: Any,
-              stop: GracefulStop) -> list[dict[str, float]]:
+def _mjx_loop(group: RunGroup, batch: _SeedBatch | None, t0: float, s0: int, bar: Any
+              ) -> list[dict[str, float]]:
     lead, runs = group.lead, group.runs
     r = lead.r
     per_chunk = r.num_envs * lead.k_steps
@@ -352,7 +352,7 @@ def _mjx_loop(group: RunGroup, batch: _SeedBatch | None, t0: float, s0: int, bar
         feedback_sessions(runs)  # a group's runs: their reward models trained in one call
         for L, i in zip(runs, info, strict=True):
             L.after_step(i, t0, s0, bar if L is lead else None, prev=prev)
-        group.stop_if_asked(stop)
+        group.stop_if_asked()
     return info
 
 

@@ -144,7 +144,7 @@ class Checkpointing:
         """Write a checkpoint at the current step unless the latest one is already there."""
         tc = time.perf_counter()
         self.finish_eval()  # the eval rows of earlier steps are written before it
-        self._timed("eval", tc)
+        self.timed("eval", tc)
         self.collect_updates()  # a checkpoint holds no unchecked SAC state (the NaN guard)
         self.settle_reward()  # nor an unchecked reward model; the rows before it are written
         latest = self.ckpt.latest()
@@ -152,5 +152,5 @@ class Checkpointing:
             return latest
         tc = time.perf_counter()
         path = self.ckpt.save(self.step, self.jax_state(), self.host_state())
-        self._timed("checkpoint", tc)
+        self.timed("checkpoint", tc)
         return path

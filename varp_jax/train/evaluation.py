@@ -137,7 +137,7 @@ def evaluate_runs(learners: list[Any]) -> bool:
     if not all(L._due(L.r.eval_every, L.r.num_envs) for L in learners):
         return False
     tc = time.perf_counter()
-    with lead._doing(f"the evaluations at step {lead.step:,}"):
+    with lead.doing(f"the evaluations at step {lead.step:,}"):
         policies = [L._policy_to_evaluate() for L in learners]  # run by run, as Evaluation.evaluate
         ex = ThreadPoolExecutor(max_workers=width, thread_name_prefix="eval-group")
         try:
@@ -152,5 +152,5 @@ def evaluate_runs(learners: list[Any]) -> bool:
             ex.shutdown(wait=False)
     for L, res in zip(learners, results, strict=True):
         L._eval_done = (L.step, res)
-    lead._timed("eval", tc)
+    lead.timed("eval", tc)
     return True

@@ -143,7 +143,7 @@ class Trainer(Phases, Evaluation, Checkpointing):
         another device is copied back when used, never wrong."""
         return seeds.on_device(self.device)
 
-    def _timed(self, name: str, t0: float) -> float:
+    def timed(self, name: str, t0: float) -> float:
         """Add the seconds since ``t0`` to timer ``name``; returns them."""
         sec = time.perf_counter() - t0
         self.timers[name] = self.timers.get(name, 0.0) + sec
@@ -217,9 +217,9 @@ class Trainer(Phases, Evaluation, Checkpointing):
             self.settle_reward(wait=False)
         if self.session_due():
             tc = time.perf_counter()
-            with self._doing(f"the feedback session at step {self.step:,}"):
+            with self.doing(f"the feedback session at step {self.step:,}"):
                 self.feedback_session()
-            self._timed("feedback", tc)
+            self.timed("feedback", tc)
         if self._due(r.run.log_every, n):
             self.log_row(sac_info, t0, s0, bar)
         self.finish_eval(wait=False)  # --async-eval: the row of an evaluation that has finished
@@ -258,20 +258,20 @@ class Trainer(Phases, Evaluation, Checkpointing):
                 self._eval_owed = None
             tc = time.perf_counter()
             self.start_eval()
-            self._timed("eval", tc)
+            self.timed("eval", tc)
             return
         done, self._eval_done = self._eval_done, None
         if eval_due and done is not None and done[0] == self.step:  # the group evaluated it (evaluate_runs)
             self.log.write("eval", {"step": self.step, **done[1]})
         elif eval_due:
             tc = time.perf_counter()
-            with self._doing(f"the evaluation at step {self.step:,}"):
+            with self.doing(f"the evaluation at step {self.step:,}"):
                 self.log.write("eval", {"step": self.step, **self.evaluate()})
-            self._timed("eval", tc)
+            self.timed("eval", tc)
         if ckpt_due:
             self.checkpoint_now()
 
-    def _doing(self, what: str) -> contextlib.AbstractContextManager:
+    def doing(self, what: str) -> contextlib.AbstractContextManager:
         """Names long work for a first SIGINT/SIGTERM's message (:meth:`GracefulStop.doing`)."""
         return self._stop.doing(what) if self._stop is not None else contextlib.nullcontext()
 

@@ -98,11 +98,9 @@ class RunGroup:
         return len(self.runs)
 
     def timed(self, name: str, t0: float) -> float:
-        """Add the seconds since ``t0`` (``time.perf_counter()``) to the group's timer ``name``;
-        returns them."""
-        sec = time.perf_counter() - t0
-        self.timers[name] = self.timers.get(name, 0.0) + sec
-        return sec
+        """Add the seconds since ``t0`` (``time.perf_counter()``) to the group's timer ``name`` (the
+        runs share one dict: :meth:`Trainer.timed` of the lead); returns them."""
+        return self.lead.timed(name, t0)
 
     # ------------------------------------------------------------------ start and end
     def resume(self) -> None:
@@ -135,12 +133,15 @@ class RunGroup:
             L.set_signal_handler(stop)
 
     def doing(self, what: str) -> contextlib.AbstractContextManager:
-        """Names long work for a first SIGINT/SIGTERM's message (:meth:`GracefulStop.doing`)."""
-        return self.stop.doing(what) if self.stop is not None else contextlib.nullcontext()
+        """Names long work for a first SIGINT/SIGTERM's message (:meth:`Trainer.doing` of the lead,
+        which holds the group's handler)."""
+        return self.lead.doing(what)
 
-    def stop_if_asked(self, stop: GracefulStop) -> None:
-        """After a signal: checkpoint every run and raise (:func:`stop_if_asked`)."""
-        stop_if_asked(self.runs, stop)
+    def stop_if_asked(self) -> None:
+        """After a signal to the handler of :meth:`handle_signals`: checkpoint every run and raise
+        (:func:`stop_if_asked`). Without a handler, nothing to do."""
+        if self.stop is not None:
+            stop_if_asked(self.runs, self.stop)
 
     def finish(self) -> None:
         """The end of the loop: every run's last SAC call checked and its reward model settled."""
@@ -262,15 +263,14 @@ def run_group(group: RunGroup) -> list[dict[str, Any]]:
     try:
         with GracefulStop(group.lead.resume_hint) as stop:  # SIGINT/SIGTERM: checkpoint at the
             group.handle_signals(stop)  # next safe step, then stop
-            step_loop(group, obs, k_steps, t0, s0, bar, stop)
+            step_loop(group, obs, k_steps, t0, s0, bar)
         group.finish()
     finally:
         bar.close()
     return group.summaries(s0)
 
 
-def step_loop(group: RunGroup, obs: np.ndarray, k_steps: int, t0: float, s0: int, bar: Any,
-              stop: GracefulStop) -> None:
+def step_loop(group: RunGroup, obs: np.ndarray, k_steps: int, t0: float, s0: int, bar: Any) -> None:
     """Algorithm 1 for every run of ``group`` at once, one pool step a turn (``obs``: ``[S, N, d]``), to
     ``steps``: roll the policy out (:meth:`RunGroup.collect`); every ``update_every`` steps, SAC on the
     learned reward (:meth:`RunGroup.update_sac`); then, when the schedule says so, the feedback session
@@ -288,7 +288,7 @@ def step_loop(group: RunGroup, obs: np.ndarray, k_steps: int, t0: float, s0: int
         bar.update(r.num_envs)
         group.after_step(pending, t0, s0, bar)
         if pending == 0 or lead.step < r.seed_steps:  # safe point: no SAC updates owed to past steps
-            group.stop_if_asked(stop)
+            group.stop_if_asked()
 
 
 def start_episodes(learners: list[Trainer], pool: EnvPool) -> np.ndarray:

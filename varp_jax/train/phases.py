@@ -93,13 +93,13 @@ class Phases:
         ``feedback_finish`` split the session's time into these three parts (:func:`_trained`)."""
         tc = time.perf_counter()
         s = self.session_inputs()
-        self._timed("feedback_inputs", tc)
+        self.timed("feedback_inputs", tc)
         tc = time.perf_counter()
         trained = None if s is None else rm.train_session(s, self.r.reward_epochs)
         _trained(self, tc, [trained])
         tc = time.perf_counter()
         self.session_finish(trained)
-        self._timed("feedback_finish", tc)
+        self.timed("feedback_finish", tc)
 
     def session_due(self) -> bool:
         """Whether the feedback session falls at the current step (a preference method, its schedule
@@ -277,7 +277,7 @@ def _trained(lead: Any, tc: float, trained: list[Any]) -> None:
     ``--async-feedback`` only the dispatch (the training then runs beside the loop)."""
     if not lead.r.run.async_feedback:
         jax.block_until_ready([t for t in trained if t is not None])
-    lead._timed("feedback_train", tc)
+    lead.timed("feedback_train", tc)
 
 
 def feedback_sessions(learners: list[Any]) -> bool:
@@ -293,13 +293,13 @@ def feedback_sessions(learners: list[Any]) -> bool:
         return False
     lead = learners[0]
     tc = time.perf_counter()
-    with lead._doing(f"the feedback session at step {lead.step:,}"):
+    with lead.doing(f"the feedback session at step {lead.step:,}"):
         sessions = []
         t1 = time.perf_counter()
         for L in learners:
             with L.on_device():
                 sessions.append(L.session_inputs())
-        lead._timed("feedback_inputs", t1)
+        lead.timed("feedback_inputs", t1)
         t2 = time.perf_counter()
         if all(s is not None for s in sessions) and len({L.r.reward_epochs for L in learners}) == 1:
             trained = rm.train_runs(sessions, epochs=lead.r.reward_epochs)
@@ -311,6 +311,6 @@ def feedback_sessions(learners: list[Any]) -> bool:
         for L, t in zip(learners, trained, strict=True):
             with L.on_device():
                 L.session_finish(t)
-        lead._timed("feedback_finish", t3)
-    lead._timed("feedback", tc)
+        lead.timed("feedback_finish", t3)
+    lead.timed("feedback", tc)
     return True
