@@ -565,23 +565,78 @@ def plan_study(study: Study, paths: Paths, cells: Sequence[Cell], seeds: Sequenc
     return [(c, seed_states(paths, c, seeds)) for c in cells]
 
 
+def busy_runs(paths: Paths, cells: Sequence[Cell], seeds: Sequence[int]) -> dict[Path, int]:
+    """The run directories of ``cells`` x ``seeds`` that a live process still writes (its pid;
+    :func:`varp_jax.run_io.run_dir_holder`): a process of an earlier ``study run`` that was cut short
+    (its runs were signalled and checkpoint, then exit, on their own time)."""
+    from varp_jax.run_io import run_dir_holder
+
+    out = {}
+    for c in cells:
+        for s in seeds:
+            pid = run_dir_holder(paths.run(c.name, s))
+            if pid is not None:
+                out[paths.run(c.name, s)] = pid
+    return out
+
+
+def wait_for_runs(paths: Paths, cells: Sequence[Cell], seeds: Sequence[int], *, wait_s: float,
+                  log: Callable[[str], None] = print, poll_s: float = 1.0) -> dict[Path, int]:
+    """Wait up to ``wait_s`` seconds for the processes still writing run directories of this study
+    (:func:`busy_runs`) to exit, so that the plan sees their last checkpoints; a line names them at
+    the start and every minute. Returns the directories still busy at the end (empty: none)."""
+    busy = busy_runs(paths, cells, seeds)
+    if not busy:
+        return busy
+    t0 = last = time.time()
+
+    def say(b: dict[Path, int], what: str) -> None:
+        pids = sorted(set(b.values()))
+        log(f"study: {len(b)} run director{'y' if len(b) == 1 else 'ies'} still written by "
+            f"pid {', '.join(map(str, pids))} (an earlier study run's process, checkpointing before it "
+            f"exits): {what}")
+
+    say(busy, f"waiting up to {wait_s:.0f} s (--wait)")
+    while busy and time.time() - t0 < wait_s:
+        time.sleep(min(poll_s, max(0.0, wait_s - (time.time() - t0))))
+        busy = busy_runs(paths, cells, seeds)
+        if busy and time.time() - last >= 60:
+            say(busy, f"still waiting ({time.time() - t0:.0f} s so far)")
+            last = time.time()
+    if not busy:
+        log(f"study: those processes have exited after {time.time() - t0:.0f} s; planning from their "
+            f"checkpoints")
+    return busy
+
+
 def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | None = None,
               jobs: int | None = None, small: bool = False, dry_run: bool = False, ray: bool = False,
               address: str | None = None, results: str | Path = "results", runs: str | Path = "runs/study",
               log: Callable[[str], None] = print, groups: bool = True, num_cpus: int | None = None,
-              ray_init: dict[str, Any] | None = None) -> int:
+              ray_init: dict[str, Any] | None = None, wait: float = 900.0) -> int:
     """``study run``: train the missing cells and harvest them. Returns the exit code (0: every
     requested seed of every requested cell is complete; 130 after a signal; 1 otherwise).
     ``jobs``: processes at once (default 1; with ``ray``: trials at once, default as many as the Ray
     resources allow). ``groups``: cells that differ only in ``lam`` and ``agent_term`` train in one
     process (a run group, :func:`group_cells`); ``False``: one process per cell. ``ray``: every
     missing seed is a Ray task (:func:`run_ray`; ``address``, ``num_cpus`` and ``ray_init``, extra
-    ``ray.init`` arguments, are for it)."""
+    ``ray.init`` arguments, are for it). ``wait``: seconds to wait first for processes of an earlier
+    run still writing these run directories (:func:`wait_for_runs`); still busy after it: exit 1."""
     groups_ = groups and not ray
     chosen = select_cells(study, cells)
     want = parse_seeds(seeds, study)
     validate_cells(study, chosen, small=small)
     paths = Paths(Path(results) / study.name, Path(runs) / study.name)
+    if dry_run:
+        for d, pid in busy_runs(paths, chosen, want).items():
+            log(f"  busy: {d} is still written by pid {pid}; a run would wait for it (--wait)")
+    else:
+        busy = wait_for_runs(paths, chosen, want, wait_s=wait, log=log)
+        if busy:
+            log(f"study {study.name}: {len(busy)} run director{'y is' if len(busy) == 1 else 'ies are'} "
+                f"still in use after {wait:.0f} s (pid {', '.join(map(str, sorted(set(busy.values()))))}); "
+                f"wait for those processes or stop them, then run the same command again")
+            return 1
     plan = plan_study(study, paths, chosen, want)
     log(f"study {study.name}: {len(chosen)} cell(s) x seeds {','.join(map(str, want))}; results in "
         f"{paths.results}, runs in {paths.runs}")
@@ -678,6 +733,10 @@ class RunArgs:
     groups: bool = True
     """Train the cells that differ only in lam and agent_term in one process (a run group: one
     environment pool, their SAC updates vmapped); --no-groups: one process per cell."""
+    wait: float = 900.0
+    """Seconds to wait, before planning, for processes of an earlier study run that still write these
+    cells' run directories (a command cut short: its runs checkpoint, then exit); still busy after
+    it: exit 1. 0: do not wait."""
 
 
 @dataclass(frozen=True)
@@ -700,11 +759,14 @@ def main(args: RunArgs | ReportArgs) -> int:
     if isinstance(args, RunArgs):
         if args.jobs is not None and args.jobs < 1:
             raise StudyError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.wait < 0:
+            raise StudyError(f"--wait must be >= 0 seconds, got {args.wait:g}")
         if (args.address or args.num_cpus is not None) and not args.ray:
             raise StudyError("--address and --num-cpus are for --ray")
         return run_study(load_study(args.study), cells=args.cells, seeds=args.seeds, jobs=args.jobs,
                          small=args.small, dry_run=args.dry_run, ray=args.ray, address=args.address,
-                         results=args.results, runs=args.runs, groups=args.groups, num_cpus=args.num_cpus)
+                         results=args.results, runs=args.runs, groups=args.groups, num_cpus=args.num_cpus,
+                         wait=args.wait)
     from experiments.study_report import write_report
 
     res = Path(args.results)

@@ -196,6 +196,55 @@ def test_harvest_partial_and_provenance(tmp_path: Path) -> None:
     assert [p["returncode"] for p in info["processes"]] == [130, 0]
 
 
+def test_a_run_waits_for_an_earlier_process_still_writing_its_run_dirs(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A command cut short leaves its runs checkpointing: the next ``study run`` waits for them before
+    it plans (else it would launch into a locked directory and fail, or plan from a checkpoint
+    being written)."""
+    import threading
+
+    from varp_jax.run_io import run_dir_holder
+
+    monkeypatch.setattr(st.Runner, "run", lambda self, jobs: pytest.fail("a process was launched"))
+    s = _study(tmp_path, TWO_CELLS)
+    paths = st.Paths(tmp_path / "results" / "t", tmp_path / "runs" / "t")
+    a = s.cell("a")
+    d = paths.run("a", 1)
+    hold = ("import sys; from varp_jax.run_io import run_dir_lock\n"  # holds it until told to let go
+            "with run_dir_lock([sys.argv[1]]):\n"
+            "    print('held', flush=True); sys.stdin.readline()")
+    p = subprocess.Popen([sys.executable, "-c", hold, str(d)], cwd=ROOT, stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True)
+    assert p.stdin is not None and p.stdout is not None
+
+    def release() -> None:
+        p.stdin.write("\n")
+        p.stdin.flush()
+
+    try:
+        assert p.stdout.readline().strip() == "held"
+        assert run_dir_holder(d) == p.pid and st.busy_runs(paths, [a], s.seeds) == {d: p.pid}
+        lines: list[str] = []
+        # no waiting: refused before anything is planned or launched
+        assert st.run_study(s, cells=["a"], results=tmp_path / "results", runs=tmp_path / "runs",
+                            log=lines.append, wait=0) == 1
+        assert any("still in use" in x and str(p.pid) in x for x in lines), lines
+        assert st.wait_for_runs(paths, [a], s.seeds, wait_s=0.2, log=lines.append) == {d: p.pid}
+        lines.clear()
+        threading.Timer(1.0, release).start()
+        t0 = time.time()
+        assert st.wait_for_runs(paths, [a], s.seeds, wait_s=60, log=lines.append, poll_s=0.1) == {}
+        assert time.time() - t0 > 0.9  # it waited for the holder to let go
+        assert str(p.pid) in lines[0] and "exited" in lines[-1], lines
+        p.wait(timeout=30)
+    finally:
+        p.kill()
+        p.wait()
+    assert run_dir_holder(d) is None  # released: the lock file names nobody
+    (d / ".lock").write_text(f"{p.pid}\n")  # a holder killed before its release: a dead pid
+    assert run_dir_holder(d) is None and st.busy_runs(paths, [a], s.seeds) == {}
+
+
 @pytest.mark.slow
 def test_killed_cell_resumes(tmp_path: Path) -> None:
     """A real SIGTERM to ``study run`` mid-cell, then the same command: the seeds resume."""

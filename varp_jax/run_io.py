@@ -113,6 +113,20 @@ def holds_run_dir(d: str | os.PathLike) -> bool:
         return False
 
 
+def run_dir_holder(d: str | os.PathLike) -> int | None:
+    """The pid of the live process that holds ``<d>/.lock`` (:func:`run_dir_lock` writes the holder's
+    pid there and clears it on release), or None: no lock file, no pid in it, or a pid no longer alive
+    (a process killed before its release). Read without taking the lock, so a process starting in
+    ``d`` meanwhile is never refused because of the check."""
+    try:
+        pid = (Path(d) / ".lock").read_text().strip()
+    except OSError:
+        return None
+    if not pid.isdigit() or int(pid) == os.getpid():
+        return None
+    return int(pid) if _pid_alive(int(pid)) else None
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
