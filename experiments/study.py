@@ -621,7 +621,8 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
     process (a run group, :func:`group_cells`); ``False``: one process per cell. ``ray``: every
     missing seed is a Ray task (:func:`run_ray`; ``address``, ``num_cpus`` and ``ray_init``, extra
     ``ray.init`` arguments, are for it). ``wait``: seconds to wait first for processes of an earlier
-    run still writing these run directories (:func:`wait_for_runs`); still busy after it: exit 1."""
+    run still writing these run directories (:func:`wait_for_runs`; not with ``ray``); still busy
+    after it: exit 1."""
     groups_ = groups and not ray
     chosen = select_cells(study, cells)
     want = parse_seeds(seeds, study)
@@ -630,8 +631,12 @@ def run_study(study: Study, *, cells: Sequence[str] | None = None, seeds: str | 
     if dry_run:
         for d, pid in busy_runs(paths, chosen, want).items():
             log(f"  busy: {d} is still written by pid {pid}; a run would wait for it (--wait)")
-    else:
-        busy = wait_for_runs(paths, chosen, want, wait_s=wait, log=log)
+    elif not ray:  # (Ray's workers may be other hosts: a pid read here would name nothing)
+        try:
+            busy = wait_for_runs(paths, chosen, want, wait_s=wait, log=log)
+        except KeyboardInterrupt:
+            log(f"study {study.name}: interrupted while waiting; nothing launched")
+            return 130
         if busy:
             log(f"study {study.name}: {len(busy)} run director{'y is' if len(busy) == 1 else 'ies are'} "
                 f"still in use after {wait:.0f} s (pid {', '.join(map(str, sorted(set(busy.values()))))}); "
@@ -736,7 +741,7 @@ class RunArgs:
     wait: float = 900.0
     """Seconds to wait, before planning, for processes of an earlier study run that still write these
     cells' run directories (a command cut short: its runs checkpoint, then exit); still busy after
-    it: exit 1. 0: do not wait."""
+    it: exit 1. 0: do not wait. Not with --ray."""
 
 
 @dataclass(frozen=True)
