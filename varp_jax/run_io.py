@@ -104,24 +104,27 @@ def run_dir_lock(dirs: Iterable[str | os.PathLike]) -> Iterator[None]:
             f.close()
 
 
-def holds_run_dir(d: str | os.PathLike) -> bool:
-    """Whether this process holds ``<d>/.lock`` (:func:`run_dir_lock`: the holder's pid is written there
-    and cleared on release); then no other process writes ``d``."""
+def _lock_pid(d: str | os.PathLike) -> str:
+    """What ``<d>/.lock`` names (:func:`run_dir_lock` writes the holder's pid there and clears it on
+    release): the pid as text, ``""`` when it names nobody or there is no lock file."""
     try:
-        return (Path(d) / ".lock").read_text().strip() == str(os.getpid())
+        return (Path(d) / ".lock").read_text().strip()
     except OSError:
-        return False
+        return ""
+
+
+def holds_run_dir(d: str | os.PathLike) -> bool:
+    """Whether this process holds ``<d>/.lock`` (:func:`run_dir_lock`); then no other process writes
+    ``d``."""
+    return _lock_pid(d) == str(os.getpid())
 
 
 def run_dir_holder(d: str | os.PathLike) -> int | None:
-    """The pid of the live process that holds ``<d>/.lock`` (:func:`run_dir_lock` writes the holder's
-    pid there and clears it on release), or None: no lock file, no pid in it, or a pid no longer alive
-    (a process killed before its release). Read without taking the lock, so a process starting in
-    ``d`` meanwhile is never refused because of the check."""
-    try:
-        pid = (Path(d) / ".lock").read_text().strip()
-    except OSError:
-        return None
+    """The pid of another live process that holds ``<d>/.lock`` (:func:`run_dir_lock`), or None: no
+    lock file, no pid in it, or a pid no longer alive (a process killed before its release). Read
+    without taking the lock, so a process starting in ``d`` meanwhile is never refused because of the
+    check."""
+    pid = _lock_pid(d)
     if not pid.isdigit() or int(pid) == os.getpid():
         return None
     return int(pid) if _pid_alive(int(pid)) else None
