@@ -278,6 +278,92 @@ def bench_group_stop(k: int = 4, labelled: tuple[int, int] = (300, 1000), pad: i
     return rows
 
 
+def _surf_tables(rng, n_lab: int, n_unl: int, t: int, obs: int, act: int):
+    """A labelled table of ``n_lab`` pairs padded as the trainer pads it (a power of two, at least
+    1,024) and an unlabelled one of ``n_unl`` pairs, ``t``-step segments, on the device."""
+    def table(n, pad):
+        b = _prefs_sized(rng, pad, t, obs, act)
+        return rm.as_table(b)._replace(weight=(jnp.arange(pad) < n).astype(jnp.float32))
+    return table(n_lab, max(1024, rm.pad_size(n_lab))), table(n_unl, rm.pad_size(n_unl))
+
+
+def _prefs_sized(rng, b, t, obs, act):
+    f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
+    m = jnp.ones((b, t))
+    return rm.PrefBatch(f(b, t, obs), f(b, t, act), m, f(b, t, obs), f(b, t, act), m,
+                        jnp.asarray(rng.integers(0, 2, b), jnp.float32), jnp.ones(b))
+
+
+def surf_step_flops(cfg: rm.RewardConfig, state: rm.RewardState, lab: rm.PrefTable, unl: rm.PrefTable,
+                    n_unl: int) -> float:
+    """Floating-point operations of ONE SURF reward step of one run (all members: the cropped labelled
+    pairs, the unlabelled minibatch scored once and its cropped cross-entropy, the Adam step), as XLA's
+    cost analysis of the compiled step counts them on this backend (nan where none is given)."""
+    from varp_jax import reward_model as rmod
+    from varp_jax import surf
+
+    def step(st, lab, unl, n_unl):
+        u = surf.prepare(unl, n_unl, jax.random.key(1), cfg, st.step)
+        idx = jnp.broadcast_to(jnp.arange(cfg.batch_size), (cfg.ensemble_size, cfg.batch_size))
+        return rmod._step(st, lab.pairs(idx), None, cfg, u)
+
+    try:
+        cost = jax.jit(step).lower(state, lab, unl, jnp.asarray(n_unl)).compile().cost_analysis()
+    except Exception:  # a backend without cost analysis
+        return float("nan")
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float((cost or {}).get("flops", float("nan")))
+
+
+SURF_VARIANTS = {"float32": ("float32", None), "float32, highest": ("float32", "highest"),
+                 "bfloat16": ("bfloat16", None)}
+"""Layer dtype and matmul precision of each row of :func:`bench_surf`: the default (float32 layers;
+XLA's default precision, which on recent NVIDIA cards lets float32 matrix products use TF32 tensor
+cores), float32 at the highest precision (true float32 products), and ``--reward-dtype bfloat16``."""
+
+
+def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 700, unlabelled: int = 8192,
+               t: int = 60, hidden=(256, 256, 256), epochs: int = 2, obs: int = 24, act: int = 6,
+               repeats: int = 2) -> list[dict]:
+    """SURF's reward training at walker's sizes (obs 24, act 6; windows of 50 + 2 x 5 steps; batch 128
+    with ``mu = 4`` times as many unlabelled pairs a step; ensemble 3; lam 0, as the ``surf`` cells):
+    ``epochs`` epochs over ``labelled`` pairs of a run group of each size in ``runs`` (one call,
+    :func:`varp_jax.reward_model.train_runs`; one run alone is :func:`~varp_jax.reward_model.train`),
+    for each layer dtype / matmul precision in ``variants`` (:data:`SURF_VARIANTS`). Per row: ms a
+    reward step (all the group's runs), XLA's FLOP count of one run's step and the rate it implies,
+    and what one feedback session at ``labelled`` pairs costs at SURF's 1,000 epochs (the ms a step
+    times the steps). The unlabelled store's size does not enter a step's arithmetic (each step
+    gathers ``mu x 128`` pairs from it), so a small one stands in for the 100,000 a run keeps."""
+    from varp_jax.surf import SurfConfig
+
+    rows, rng = [], np.random.default_rng(5)
+    lab, unl = _surf_tables(rng, labelled, unlabelled, t, obs, act)
+    scfg = SurfConfig(threshold_u=0.99, mu=4, inv_label_ratio=100, segment_length=t - 10)
+    steps = epochs * -(-labelled // 128)
+    for name in variants:
+        dtype, precision = SURF_VARIANTS[name]
+        net = None if dtype == "float32" else rm.bf16_net(tuple(hidden))
+        cfg = rm.RewardConfig(hidden=tuple(hidden), batch_size=128, early_stop_acc=1.0, surf=scfg, net=net)
+        with jax.default_matmul_precision(precision):
+            flops = surf_step_flops(cfg, rm.init(jax.random.key(0), obs, act, cfg), lab, unl, unlabelled)
+            for k in runs:
+                sessions = [rm.RunSession(rm.init(jax.random.key(i), obs, act, cfg), lab, labelled, None,
+                                          jax.random.key(20 + i), cfg, (unl, unlabelled)) for i in range(k)]
+                run = lambda ss=sessions: jax.block_until_ready(
+                    [st.params for st, _ in rm.train_runs(ss, epochs=epochs)])
+                t0 = time.perf_counter()
+                run()
+                first = time.perf_counter() - t0
+                sec = timeit(run, repeats=repeats, warmup=0)
+                ms = 1e3 * sec / steps
+                rows.append({"variant": name, "runs": k, "labelled": labelled, "T": t, "steps": steps,
+                             "ms_per_step": round(ms, 3), "gflop_per_run_step": round(flops / 1e9, 3),
+                             "gflop_s": round(k * flops / (ms * 1e-3) / 1e9, 1),
+                             "session_s_at_1000_epochs": round(ms * 1e-3 * 1000 * steps / epochs, 1),
+                             "first_call_s(compile)": round(first, 2)})
+    return rows
+
+
 def scale_study(cfg: rm.RewardConfig, seg_lens=(50, 500), pairs: int = 64) -> list[dict]:
     """L_VLM and its gradient norm at init (one member) vs segment length, plain vs normalised."""
     rows, rng = [], np.random.default_rng(2)
@@ -310,7 +396,19 @@ def main() -> None:
                     help="only a run group's feedback session: K runs' reward training in one call "
                          "(vmapped, and in sequence) against one run's, at 150/600/1,100 labelled pairs "
                          "padded to 2,048, then with the early stop")
+    ap.add_argument("--surf", type=int, nargs="+", default=None, metavar="K",
+                    help="only SURF's reward training at walker's sizes: run groups of K runs (e.g. 1 3 6), "
+                         "float32 (default and highest precision) and bfloat16 layers (3x256 with --full, "
+                         "else 64x64 and fewer labels)")
     args = ap.parse_args()
+    if args.surf is not None:
+        kw = {} if args.full else dict(hidden=(64, 64), labelled=300, unlabelled=2048, epochs=1, repeats=1)
+        rows = bench_surf(runs=tuple(args.surf), **kw)
+        print_table(rows, f"SURF's reward training per step (walker sizes), {jax.default_backend()}")
+        write_json("bench_reward_surf" + ("_full" if args.full else ""), rows,
+                   config={"hidden": kw.get("hidden", (256, 256, 256)), "ensemble": 3, "batch": 128, "mu": 4,
+                           "T": 60, "labelled": kw.get("labelled", 700)})
+        return
     if args.group is not None:
         hidden = rm.RewardConfig().hidden if args.full else (64, 64)
         rows = bench_group(k=args.group, hidden=hidden)
