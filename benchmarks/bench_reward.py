@@ -316,10 +316,11 @@ def surf_step_flops(cfg: rm.RewardConfig, state: rm.RewardState, lab: rm.PrefTab
 
 
 SURF_VARIANTS = {"float32": ("float32", None), "float32, highest": ("float32", "highest"),
-                 "bfloat16": ("bfloat16", None)}
-"""Layer dtype and matmul precision of each row of :func:`bench_surf`: the default (float32 layers;
-XLA's default precision, which on recent NVIDIA cards lets float32 matrix products use TF32 tensor
-cores), float32 at the highest precision (true float32 products), and ``--reward-dtype bfloat16``."""
+                 "float32, tf32": ("float32", "tensorfloat32"), "bfloat16": ("bfloat16", None)}
+"""Layer dtype and matmul precision of each row of :func:`bench_surf`: the default (float32 layers at
+XLA's default precision, which JAX documents as allowing TF32 on recent NVIDIA cards), float32 at the
+highest precision (true float32 products), float32 with TF32 products asked for explicitly, and
+``--reward-dtype bfloat16``. Default against highest says whether the default takes the TF32 path."""
 
 
 def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 700, unlabelled: int = 8192,
@@ -398,8 +399,8 @@ def main() -> None:
                          "padded to 2,048, then with the early stop")
     ap.add_argument("--surf", type=int, nargs="+", default=None, metavar="K",
                     help="only SURF's reward training at walker's sizes: run groups of K runs (e.g. 1 3 6), "
-                         "float32 (default and highest precision) and bfloat16 layers (3x256 with --full, "
-                         "else 64x64 and fewer labels)")
+                         "float32 (default, highest and TF32 precision) and bfloat16 layers "
+                         "(3x256 with --full, else 64x64 and fewer labels)")
     args = ap.parse_args()
     if args.surf is not None:
         kw = {} if args.full else dict(hidden=(64, 64), labelled=300, unlabelled=2048, epochs=1, repeats=1)
