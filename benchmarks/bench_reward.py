@@ -29,10 +29,10 @@ from varp_jax import reward_model as rm
 OBS, ACT = 17, 6  # cheetah
 
 
-def _prefs(rng, b, t):
+def _prefs(rng, b, t, obs: int = OBS, act: int = ACT):
     f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
     m = jnp.ones((b, t))
-    return rm.PrefBatch(f(b, t, OBS), f(b, t, ACT), m, f(b, t, OBS), f(b, t, ACT), m,
+    return rm.PrefBatch(f(b, t, obs), f(b, t, act), m, f(b, t, obs), f(b, t, act), m,
                         jnp.asarray(rng.integers(0, 2, b), jnp.float32), jnp.ones(b))
 
 
@@ -282,16 +282,9 @@ def _surf_tables(rng, n_lab: int, n_unl: int, t: int, obs: int, act: int):
     """A labelled table of ``n_lab`` pairs padded as the trainer pads it (a power of two, at least
     1,024) and an unlabelled one of ``n_unl`` pairs, ``t``-step segments, on the device."""
     def table(n, pad):
-        b = _prefs_sized(rng, pad, t, obs, act)
+        b = _prefs(rng, pad, t, obs, act)
         return rm.as_table(b)._replace(weight=(jnp.arange(pad) < n).astype(jnp.float32))
     return table(n_lab, max(1024, rm.pad_size(n_lab))), table(n_unl, rm.pad_size(n_unl))
-
-
-def _prefs_sized(rng, b, t, obs, act):
-    f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
-    m = jnp.ones((b, t))
-    return rm.PrefBatch(f(b, t, obs), f(b, t, act), m, f(b, t, obs), f(b, t, act), m,
-                        jnp.asarray(rng.integers(0, 2, b), jnp.float32), jnp.ones(b))
 
 
 def surf_step_flops(cfg: rm.RewardConfig, state: rm.RewardState, lab: rm.PrefTable, unl: rm.PrefTable,
