@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import print_table, timeit, write_json
+from benchmarks.common import compiled_flops, print_table, timeit, write_json
 from varp_jax import reward_model as rm
 
 OBS, ACT = 17, 6  # cheetah
@@ -300,12 +300,7 @@ def surf_step_flops(cfg: rm.RewardConfig, state: rm.RewardState, lab: rm.PrefTab
         idx = jnp.broadcast_to(jnp.arange(cfg.batch_size), (cfg.ensemble_size, cfg.batch_size))
         return rmod._step(st, lab.pairs(idx), None, cfg, u)
 
-    try:
-        cost = jax.jit(step).lower(state, lab, unl, jnp.asarray(n_unl)).compile().cost_analysis()
-    except Exception:  # a backend without cost analysis
-        return float("nan")
-    cost = cost[0] if isinstance(cost, list) else cost
-    return float((cost or {}).get("flops", float("nan")))
+    return compiled_flops(step, state, lab, unl, jnp.asarray(n_unl))
 
 
 SURF_VARIANTS = {"float32": ("float32", None), "float32, highest": ("float32", "highest"),

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import print_table, timeit, write_json
+from benchmarks.common import compiled_flops, print_table, timeit, write_json
 from varp_jax import sac
 from varp_jax.train.seeds import act_and_split, act_and_split_seeds, update_seeds
 
@@ -80,13 +80,8 @@ def update_flops(cfg: sac.SACConfig, state: sac.SACState, data: sac.ReplayData) 
     of the compiled program counts them on this backend (nan where the backend gives none). With the
     measured updates/s this says whether a setting is bound by arithmetic or by something else
     (kernel launches, latency): compare the implied GFLOP/s with the device's peak."""
-    step = jax.jit(lambda s, d, k: sac._sample_and_update(s, d, k, cfg))
-    try:
-        cost = step.lower(state, data, jax.random.key(0)).compile().cost_analysis()
-    except Exception:  # a backend without cost analysis
-        return float("nan")
-    cost = cost[0] if isinstance(cost, list) else cost
-    return float((cost or {}).get("flops", float("nan")))
+    return compiled_flops(lambda s, d, k: sac._sample_and_update(s, d, k, cfg), state, data,
+                          jax.random.key(0))
 
 
 def _seed_row(cfg: sac.SACConfig, obs_dim: int, act_dim: int, n: int, k: int, capacity: int,

@@ -47,6 +47,19 @@ def _cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
+def compiled_flops(fn: Callable[..., Any], *args: Any) -> float:
+    """Floating-point operations of ``jax.jit(fn)(*args)`` as XLA's cost analysis of the compiled
+    program counts them on this backend (nan where the backend gives none)."""
+    import jax
+
+    try:
+        cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    except Exception:  # a backend without cost analysis
+        return float("nan")
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float((cost or {}).get("flops", float("nan")))
+
+
 def timeit(fn: Callable[[], Any], *, repeats: int = 3, warmup: int = 1) -> float:
     """Best wall-clock seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs.
 
