@@ -327,7 +327,8 @@ def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 70
 
     rows, rng = [], np.random.default_rng(5)
     lab, unl = _surf_tables(rng, labelled, unlabelled, t, obs, act)
-    scfg = SurfConfig(threshold_u=0.99, mu=4, inv_label_ratio=100, segment_length=t - 10)
+    w = SurfConfig().dataaug_window  # stored windows are the labelled ones plus w steps each side
+    scfg = SurfConfig(threshold_u=0.99, mu=4, inv_label_ratio=100, segment_length=t - 2 * w)
     steps = epochs * -(-labelled // 128)
     for name in variants:
         dtype, precision = SURF_VARIANTS[name]
