@@ -313,7 +313,7 @@ highest precision (true float32 products), float32 with TF32 products asked for 
 
 def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 700, unlabelled: int = 8192,
                t: int = 60, hidden=(256, 256, 256), epochs: int = 2, obs: int = 24, act: int = 6,
-               repeats: int = 2) -> list[dict]:
+               repeats: int = 2, progress: bool = False) -> list[dict]:
     """SURF's reward training at walker's sizes (obs 24, act 6; windows of 50 + 2 x 5 steps; batch 128
     with ``mu = 4`` times as many unlabelled pairs a step; ensemble 3; lam 0, as the ``surf`` cells):
     ``epochs`` epochs over ``labelled`` pairs of a run group of each size in ``runs`` (one call,
@@ -322,7 +322,8 @@ def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 70
     reward step (all the group's runs), XLA's FLOP count of one run's step and the rate it implies,
     and what one feedback session at ``labelled`` pairs costs at SURF's 1,000 epochs (the ms a step
     times the steps). The unlabelled store's size does not enter a step's arithmetic (each step
-    gathers ``mu x 128`` pairs from it), so a small one stands in for the 100,000 a run keeps."""
+    gathers ``mu x 128`` pairs from it), so a small one stands in for the 100,000 a run keeps.
+    ``progress`` prints each row's line as soon as it is measured (the command line does)."""
     from varp_jax.surf import SurfConfig
 
     rows, rng = [], np.random.default_rng(5)
@@ -351,6 +352,10 @@ def bench_surf(runs=(1, 3, 6), variants=tuple(SURF_VARIANTS), labelled: int = 70
                              "gflop_s": round(k * flops / (ms * 1e-3) / 1e9, 1),
                              "session_s_at_1000_epochs": round(ms * 1e-3 * 1000 * steps / epochs, 1),
                              "first_call_s(compile)": round(first, 2)})
+                if progress:  # a row as soon as it is measured: a command cut short keeps what it measured
+                    r = rows[-1]
+                    print(f"[surf] {name}, {k} run(s): {r['ms_per_step']:.2f} ms a step, {r['gflop_s']} "
+                          f"GFLOP/s (first call {first:.1f} s)", flush=True)
     return rows
 
 
@@ -393,7 +398,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.surf is not None:
         kw = {} if args.full else dict(hidden=(64, 64), labelled=300, unlabelled=2048, epochs=1, repeats=1)
-        rows = bench_surf(runs=tuple(args.surf), **kw)
+        rows = bench_surf(runs=tuple(args.surf), progress=True, **kw)
         print_table(rows, f"SURF's reward training per step (walker sizes), {jax.default_backend()}")
         write_json("bench_reward_surf" + ("_full" if args.full else ""), rows,
                    config={"hidden": kw.get("hidden", (256, 256, 256)), "ensemble": 3, "batch": 128, "mu": 4,

@@ -136,15 +136,18 @@ def test_update_flops_follow_the_network_and_batch_sizes():
     assert flops(256, 64) / base > 2.5  # the 128x128 layer quadruples
 
 
-def test_surf_bench_counts_the_unlabelled_minibatch_and_times_a_group():
+def test_surf_bench_counts_the_unlabelled_minibatch_and_times_a_group(capsys):
     """``bench_reward.bench_surf`` (SURF's reward step): XLA's FLOP count of one run's step covers at
     least the forward matmuls of every member over the labelled AND the ``mu`` times larger unlabelled
     minibatch (both segments, every step of them), and a group of 2 runs is timed in one call."""
     from benchmarks.bench_reward import bench_surf
 
     rows = bench_surf(runs=(1, 2), variants=("float32",), labelled=130, unlabelled=256, t=20,
-                      hidden=(16,), epochs=1, repeats=1)
+                      hidden=(16,), epochs=1, repeats=1, progress=True)
     assert [r["runs"] for r in rows] == [1, 2]
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("[surf] ")]
+    assert [x.split(" ms")[0] for x in lines] == [  # a line a row, printed as it is measured
+        f"[surf] float32, {r['runs']} run(s): {r['ms_per_step']:.2f}" for r in rows]
     assert all(r["steps"] == 2 and r["ms_per_step"] > 0 for r in rows)  # ceil(130 / 128) minibatches
     members, bs, mu, obs_act = 3, 128, 4, 30
     rows_per_step = members * (bs + mu * bs) * 2 * 20
