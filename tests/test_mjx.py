@@ -10,6 +10,7 @@ from __future__ import annotations
 import varp_jax.envs  # isort: skip # noqa: F401
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -31,6 +32,14 @@ pytestmark = pytest.mark.heavy  # MJX, --seeds and subprocess runs: scripts/test
 
 OBS_TOL = 1e-3  # float32 MJX vs float64 MuJoCo after one control step (measured: ~1.2e-5)
 REWARD_TOL = 1e-4
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _reset(task, key: jax.Array, n: int):
+    """``task.reset(key, n)``, compiled once per (task, n) in this process: the tests below share
+    their cheetah resets (4 and 8 environments of one task; each compile of its 200 settling steps
+    takes ~20 s on 2 cores)."""
+    return task.reset(key, n)
 
 
 def _cpu_states(domain: str, task: str, n: int):
@@ -89,8 +98,8 @@ def test_reset_distributions():
         v = q[:, m.jnt_qposadr[j]]
         assert lo - 1e-6 <= v.min() and v.max() <= hi + 1e-6 and v.std() > 0.1 * (hi - lo)
     assert np.all(q[:, 0] == 0) and np.all(q[:, 1] == 0)  # slide joints are not randomised
-    cheetah = make_mjx_task("cheetah")
-    st = jax.jit(cheetah.reset, static_argnums=1)(jax.random.key(0), 4)
+    cheetah = make_mjx_task("cheetah", action_repeat=250)  # the reset does not depend on the repeat
+    st = _reset(cheetah, jax.random.key(0), 4)
     assert np.all(np.asarray(st.data.time) == 0)  # after the 200 settling steps, as dm_control
     assert np.abs(np.asarray(st.data.qvel)).max() < 5.0
     assert len({tuple(np.round(x, 4)) for x in np.asarray(st.obs)}) == 4
@@ -99,12 +108,12 @@ def test_reset_distributions():
 def test_time_limit_resets_the_batch():
     task = make_mjx_task("cheetah", action_repeat=250)  # 4 control steps per episode
     assert task.max_episode_steps == 4
-    st = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), 3)
+    st = _reset(task, jax.random.key(0), 4)
     step = jax.jit(task.step)
     for i in range(4):
-        st, out = step(st, jnp.zeros((3, task.act_dim)), jax.random.key(i + 1))
-        assert out.truncated.tolist() == [i == 3] * 3
-    assert st.t.tolist() == [0, 0, 0]
+        st, out = step(st, jnp.zeros((4, task.act_dim)), jax.random.key(i + 1))
+        assert out.truncated.tolist() == [i == 3] * 4
+    assert st.t.tolist() == [0, 0, 0, 0]
     assert not np.allclose(np.asarray(st.obs), np.asarray(out.next_obs))  # next_obs is the last state
 
 
@@ -136,9 +145,9 @@ def test_staggered_step_resets_only_the_environments_at_their_time_limit():
     T, B, K = task.max_episode_steps, 8, 2
     o = stagger_offsets(B, T)
     R = max_resets(o, K, T)
-    st = jax.jit(task.reset, static_argnums=1)(jax.random.key(0), B)._replace(t=jnp.asarray(o))
+    st = _reset(task, jax.random.key(0), B)._replace(t=jnp.asarray(o))
     step = jax.jit(task.step_staggered)
-    fresh_reset = jax.jit(task.reset, static_argnums=1)
+    fresh_reset = functools.partial(_reset, task)
     ended = []
     for i in range(2 * T):
         if i % K == 0:
@@ -194,6 +203,8 @@ def test_unknown_task_is_refused():
 
 
 def _cfg(out: Path, **kw) -> RunConfig:
+    """The tests' MJX run. Tests that only build a trainer keep its ``steps`` (the ring's capacity, a
+    static argument of ``init_carry``), so they reuse the carry program the shared run compiled."""
     base = dict(
         task="cheetah",
         method="varp",
@@ -434,7 +445,7 @@ def test_checkpoint_without_env_fields_restores_qpos_qvel(tmp_path):
     restores into qpos/qvel only; the checkpoints after it hold every field of ``ENV_FIELDS``."""
     from varp_jax.train import resolve
 
-    t = mjx_loop.MJXTrainer(resolve(_cfg(tmp_path / "run", steps=4000)))
+    t = mjx_loop.MJXTrainer(resolve(_cfg(tmp_path / "run")))
     try:
         assert set(t.jax_state()["carry"].env) == {*mjx_loop.ENV_FIELDS, "t"}
         host = t.host_state()
@@ -458,9 +469,9 @@ def test_host_evaluation_is_the_cpu_backends_and_device_evaluation_still_runs(tm
     is an MJX rollout, whose returns differ (other initial states, float32 physics) but are finite."""
     from varp_jax.train import Trainer, resolve
 
-    cfg = _cfg(tmp_path / "mjx", steps=4000, method="sac", labeller="auto", eval_episodes=3)
+    cfg = _cfg(tmp_path / "mjx", method="sac", labeller="auto", eval_episodes=3)
     t = mjx_loop.MJXTrainer(resolve(cfg))
-    c = Trainer(resolve(_cfg(tmp_path / "cpu", steps=4000, method="sac", labeller="auto", eval_episodes=3,
+    c = Trainer(resolve(_cfg(tmp_path / "cpu", method="sac", labeller="auto", eval_episodes=3,
                              backend="cpu")))
     try:
         # a policy that is not the initial one: the actor's weights, scaled
@@ -599,7 +610,10 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
         t = ts[0]
         kw = dict(k_steps=t.k_steps, n_updates=t.n_updates, seed_steps=t.r.seed_steps, cfg=t.r.sac,
                   predict=t.predict_static, n_fresh=t.n_fresh)
-        copy = lambda c: jax.tree.map(jnp.copy, c)
+        # copies committed to the device, as the loop passes its carry: the lone program is then the
+        # one the module's shared run compiled (an uncommitted carry is another signature to jit)
+        dev = jax.devices()[0]
+        copy = lambda c: jax.device_put(jax.tree.map(jnp.copy, c), dev)
         one = jnp.asarray(1, jnp.int32)
         for phase, sac_atol, reward_rtol in (("entropy", VMAP_ATOL, 1e-3),):
             alone, _ = mjx_chunks.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
