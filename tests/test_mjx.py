@@ -612,8 +612,7 @@ def test_vmapped_chunk_equals_the_lone_program(tmp_path):
                   predict=t.predict_static, n_fresh=t.n_fresh)
         # copies committed to the device, as the loop passes its carry: the lone program is then the
         # one the module's shared run compiled (an uncommitted carry is another signature to jit)
-        dev = jax.devices()[0]
-        copy = lambda c: jax.device_put(jax.tree.map(jnp.copy, c), dev)
+        copy = lambda c: jax.device_put(jax.tree.map(jnp.copy, c), t.carry_device)
         one = jnp.asarray(1, jnp.int32)
         for phase, sac_atol, reward_rtol in (("entropy", VMAP_ATOL, 1e-3),):
             alone, _ = mjx_chunks.run_chunks(t.task, copy(ts[0].carry), one, phase=phase, **kw)
