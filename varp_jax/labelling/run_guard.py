@@ -90,4 +90,7 @@ def preflight_run(r: Any, labeller: Any = None) -> str | None:
     flags name, or a user's VLM labeller object; ``None`` (nothing checked) for other labellers."""
     if labeller is not None:  # a labeller object has its own client settings
         return preflight_labeller(labeller)
-    return preflight(vlm_config(r.run)) if r.labeller == "vlm" else None
+    if r.labeller != "vlm":
+        return None
+    cfg = vlm_config(r.run)
+    return preflight(cfg)

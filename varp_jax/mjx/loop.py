@@ -105,6 +105,14 @@ class MJXTrainer(EpisodeReader, Trainer):
                 f"{r.steps}; lower --num-envs"
             )
         self.n_updates = max(1, int(round(r.utd * self.k_steps * r.num_envs)))
+        # staggered (the default): every environment's episodes are recorded for the episode store,
+        # which keeps B-Pref's 100; aligned: the first 64 (they all end together), and the store
+        # holds at least one batch of them
+        self.stagger = bool(r.run.mjx_stagger)
+        B = r.num_envs
+        self.offsets = stagger_offsets(B, T) if self.stagger else np.zeros(B, np.int32)
+        self.n_fresh = max_resets(self.offsets, self.k_steps, T) if self.stagger else 0
+        self.m_eps = B if self.stagger else min(B, 64)
         self.out = Path(r.out)
         self.pref_based = r.run.method != "sac"
         self._own_pool = False
@@ -120,14 +128,6 @@ class MJXTrainer(EpisodeReader, Trainer):
         # (keyed on it) is shared by trainers in a process
         self.predict_static = _PREDICT if net is None else Partial(rm.predict, net=net)
         self.capacity = max(r.num_envs, (min(1_000_000, max(r.steps, 1000)) // r.num_envs) * r.num_envs)
-        # staggered (the default): every environment's episodes are recorded for the episode store,
-        # which keeps B-Pref's 100; aligned: the first 64 (they all end together), and the store
-        # holds at least one batch of them
-        self.stagger = bool(r.run.mjx_stagger)
-        B = r.num_envs
-        self.offsets = stagger_offsets(B, T) if self.stagger else np.zeros(B, np.int32)
-        self.n_fresh = max_resets(self.offsets, self.k_steps, T) if self.stagger else 0
-        self.m_eps = B if self.stagger else min(B, 64)
         self.carry_device = jax.devices()[0]  # where the carry lives and the device calls run
         self._batch: _SeedBatch | None = None  # set when this trainer is one seed of a vmapped batch
         self._seed_index = 0
