@@ -61,7 +61,7 @@ def test_reward_and_feedback_configs_refuse_unknown_choices() -> None:
 def test_every_literal_field_is_checked_and_none_only_where_allowed() -> None:
     assert set(choices(RunConfig)) >= {"method", "labeller", "agent_term", "segment", "selection", "scale",
                                        "backend", "reward_dtype", "mjx_eval"}
-    assert choices(RewardConfig) == {"agent_term": AGENT_TERMS}
+    assert choices(RewardConfig) == {"agent_term": AGENT_TERMS, "init": ("lecun", "orthogonal", "torch")}
     assert set(choices(FeedbackConfig)) == {"segment_kind", "selection"}
 
     check_choices(Opt())

@@ -112,6 +112,13 @@ class RunConfig:
     """Compute dtype of SAC's layers in its updates (parameters, optimiser state and losses stay
     float32; acting is float32). bfloat16 is ours, meant for the GPU (B-Pref trains in float32);
     ``benchmarks.bench_sac --group`` measures its speed. Its effect on learning is not yet measured."""
+    sac_init: Literal["lecun", "orthogonal", "torch"] = "lecun"
+    """The SAC networks' layer initialiser: lecun (flax's default, ours), orthogonal (B-Pref's SAC,
+    utils.weight_init: orthogonal weights, zero biases) or torch (PyTorch's nn.Linear default)."""
+    reward_init: Literal["lecun", "orthogonal", "torch"] = "lecun"
+    """The reward members' layer initialiser: lecun (ours), torch (B-Pref's reward model, PyTorch's
+    nn.Linear default: weights and biases uniform in +-1/sqrt(fan_in)) or orthogonal. Not with a
+    custom RewardConfig.net."""
     segment: Literal["auto", "window", "episode"] = "auto"
     """Segments shown to the labeller: window (50 steps, PEBBLE) or episode (whole episodes, VARP).
     auto: preset."""

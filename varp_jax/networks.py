@@ -3,11 +3,35 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+Init = Literal["lecun", "orthogonal", "torch"]
+#: The layer initialisers of :class:`MLP` (its ``init``): ``lecun`` is flax's default (lecun-normal
+#: weights, zero biases); ``orthogonal`` is B-Pref's SAC networks' (``utils.weight_init``: orthogonal
+#: weights of gain 1, zero biases); ``torch`` is PyTorch's ``nn.Linear`` default, which B-Pref's reward
+#: model keeps (weights and biases uniform in +-1/sqrt(fan_in)).
+INITS: tuple[str, ...] = ("lecun", "orthogonal", "torch")
+
+
+def layer_init(kind: str, fan_in: int) -> tuple[Callable, Callable]:
+    """``(kernel_init, bias_init)`` of a Dense layer with ``fan_in`` inputs under the initialiser
+    ``kind`` (:data:`INITS`)."""
+    if kind == "lecun":
+        return nn.initializers.lecun_normal(), nn.initializers.zeros_init()
+    if kind == "orthogonal":
+        return nn.initializers.orthogonal(), nn.initializers.zeros_init()
+    if kind == "torch":  # kaiming_uniform(a=sqrt(5)) of the weight: bound sqrt(6 / (6 fan_in))
+        bound = 1.0 / float(fan_in) ** 0.5
+
+        def bias(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+            return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+        return nn.initializers.variance_scaling(1 / 3, "fan_in", "uniform"), bias
+    raise ValueError(f"unknown layer initialiser {kind!r}; expected one of {INITS}")
 
 
 class MLP(nn.Module):
@@ -20,16 +44,20 @@ class MLP(nn.Module):
     out_dim: int
     activation: Callable[[jax.Array], jax.Array] = nn.relu
     output_activation: Callable[[jax.Array], jax.Array] | None = None
-    kernel_init: Callable = nn.initializers.lecun_normal()
+    initializer: str = "lecun"
+    """The layers' initialiser (:data:`INITS`): only the parameters ``init`` draws depend on it."""
     dtype: Any = None
     """Compute dtype of the layers (e.g. ``jnp.bfloat16``); parameters stay float32 and the output is
     cast back to float32 before ``output_activation``. ``None``: float32 throughout."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for h in self.hidden:
-            x = self.activation(nn.Dense(h, kernel_init=self.kernel_init, dtype=self.dtype)(x))
-        x = nn.Dense(self.out_dim, kernel_init=self.kernel_init, dtype=self.dtype)(x)
+        widths = (*self.hidden, self.out_dim)
+        for i, features in enumerate(widths):
+            kernel, bias = layer_init(self.initializer, x.shape[-1])
+            x = nn.Dense(features, kernel_init=kernel, bias_init=bias, dtype=self.dtype)(x)
+            if i < len(widths) - 1:
+                x = self.activation(x)
         if self.dtype is not None:
             x = x.astype(jnp.float32)
         if self.output_activation is not None:

@@ -66,7 +66,7 @@ def init(key: jax.Array, obs_dim: int, act_dim: int, cfg: RewardConfig) -> Rewar
     The members are ``cfg.net()`` when a custom network is given, else ``make_net(cfg.hidden)``.
     Jitted, as :func:`varp_jax.sac.init` is (1.5 s op by op at the 3x256 preset on the 2-core CPU,
     0.65 s jitted)."""
-    net = make_net(cfg.hidden) if cfg.net is None else cfg.net()
+    net = make_net(cfg.hidden, init=cfg.init) if cfg.net is None else cfg.net()
     dummy = jnp.zeros((1, obs_dim + act_dim), jnp.float32)
     params = jax.vmap(net.init, in_axes=(0, None))(jax.random.split(key, cfg.ensemble_size), dummy)
     return RewardState(params=params, opt_state=_optimizer(cfg).init(params), step=jnp.zeros((), jnp.int32))

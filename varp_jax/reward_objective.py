@@ -77,6 +77,10 @@ class RewardConfig:
     (e.g. a ``tanh`` output) when ``lam > 0``: the agent term pushes them up. Functions that only
     get parameters (``predict``, ``pref_probs``, ``varp_loss``, ...) take the same factory as
     their ``net`` argument."""
+    init: Literal["lecun", "orthogonal", "torch"] = "lecun"
+    """The members' layer initialiser (:data:`varp_jax.networks.INITS`) when ``net`` is ``None``:
+    ``lecun`` (flax's default, ours) or ``torch`` (PyTorch's ``nn.Linear`` default, which B-Pref's
+    reward model keeps: weights and biases uniform in +-1/sqrt(fan_in))."""
     surf: Any = None
     """SURF's settings (a :class:`varp_jax.surf.SurfConfig`): every reward step adds pseudo-labelled
     unlabelled pairs and crops every segment (:func:`train` then needs ``unlabelled``). ``None``:
@@ -147,20 +151,21 @@ class RewardState:
     step: jax.Array
 
 
-def make_net(hidden: tuple[int, ...], dtype: Any = None) -> MLP:
+def make_net(hidden: tuple[int, ...], dtype: Any = None, init: str = "lecun") -> MLP:
     """The member network: ``[..., d + a] -> [..., 1]`` in ``[-1, 1]``. ``dtype``: the layers' compute
-    dtype (``jnp.bfloat16`` for ``--reward-dtype bfloat16``; parameters stay float32)."""
+    dtype (``jnp.bfloat16`` for ``--reward-dtype bfloat16``; parameters stay float32); ``init``: the
+    layers' initialiser (``RewardConfig.init``)."""
     return MLP(hidden=tuple(hidden), out_dim=1, activation=nn.leaky_relu, output_activation=jnp.tanh,
-               dtype=dtype)
+               initializer=init, dtype=dtype)
 
 
 @cache
-def bf16_net(hidden: tuple[int, ...]) -> Callable[[], MLP]:
+def bf16_net(hidden: tuple[int, ...], init: str = "lecun") -> Callable[[], MLP]:
     """The ``RewardConfig.net`` factory of ``--reward-dtype bfloat16``: :func:`make_net` with bf16
     layers. Cached, so every config of one width holds the same factory: ``net`` and ``cfg`` are
     static arguments of the jitted functions, and a fresh ``partial`` per config (one per seed of
     ``--seeds``) would compile each of them again."""
-    return partial(make_net, tuple(hidden), jnp.bfloat16)
+    return partial(make_net, tuple(hidden), jnp.bfloat16, init)
 
 
 def _net_from_params(params: dict) -> MLP:

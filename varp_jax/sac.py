@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from varp_jax.networks import MLP, concat
+from varp_jax.networks import INITS, MLP, concat
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +47,9 @@ class SACConfig:
             ``"bfloat16"``: bfloat16 matmul inputs, float32 parameters, optimiser state, outputs and
             losses). Acting (``act``) always runs in float32 on the same parameters. ``bfloat16`` is
             ours (B-Pref trains in float32); ``benchmarks.bench_sac --group`` measures its speed.
+        init: the networks' layer initialiser (:data:`varp_jax.networks.INITS`): ``lecun`` (flax's
+            default, ours) or ``orthogonal`` (B-Pref's ``utils.weight_init``: orthogonal weights, zero
+            biases); only :func:`init` reads it.
     """
 
     hidden: tuple[int, ...] = (256, 256, 256)
@@ -64,10 +67,13 @@ class SACConfig:
     target_entropy: float | None = None
     scan_unroll: int = 1
     compute_dtype: str = "float32"
+    init: str = "lecun"
 
     def __post_init__(self) -> None:
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
 
     @classmethod
     def metaworld(cls) -> SACConfig:
@@ -141,10 +147,12 @@ class Actor(nn.Module):
     log_std_min: float
     log_std_max: float
     dtype: Any = None  # layer compute dtype (None: float32); the output is float32 either way
+    initializer: str = "lecun"  # SACConfig.init (only init reads it)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean, log_std = jnp.split(MLP(self.hidden, 2 * self.act_dim, dtype=self.dtype)(obs), 2, axis=-1)
+        out = MLP(self.hidden, 2 * self.act_dim, initializer=self.initializer, dtype=self.dtype)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
         log_std = jnp.tanh(log_std)  # rescale into [min, max] smoothly (as B-Pref does)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1.0)
         return mean, log_std
@@ -155,11 +163,13 @@ class TwinQ(nn.Module):
 
     hidden: tuple[int, ...]
     dtype: Any = None  # layer compute dtype (None: float32); the output is float32 either way
+    initializer: str = "lecun"  # SACConfig.init (only init reads it)
 
     @nn.compact
     def __call__(self, obs: jax.Array, act: jax.Array) -> jax.Array:
         qs = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
-                     in_axes=None, out_axes=0, axis_size=2)(self.hidden, 1, dtype=self.dtype)
+                     in_axes=None, out_axes=0, axis_size=2)(self.hidden, 1, initializer=self.initializer,
+                                                            dtype=self.dtype)
         return qs(concat(obs, act))[..., 0]
 
 
@@ -181,8 +191,8 @@ def _nets(act_dim: int, cfg: SACConfig) -> tuple[Actor, TwinQ]:
     """The update's networks, in ``cfg.compute_dtype`` (parameters are float32 either way, so the same
     parameters serve float32 acting)."""
     dtype = jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else None
-    return (Actor(cfg.hidden, act_dim, cfg.log_std_min, cfg.log_std_max, dtype=dtype),
-            TwinQ(cfg.hidden, dtype=dtype))
+    return (Actor(cfg.hidden, act_dim, cfg.log_std_min, cfg.log_std_max, dtype=dtype, initializer=cfg.init),
+            TwinQ(cfg.hidden, dtype=dtype, initializer=cfg.init))
 
 
 def _opts(cfg: SACConfig) -> tuple[optax.GradientTransformation, ...]:
