@@ -370,7 +370,8 @@ value = 0.5
 
 
 @pytest.mark.unit
-@pytest.mark.parametrize("name", ["ci_small", "locomotion", "manipulation", "speed_check"])
+@pytest.mark.parametrize("name", ["ci_small", "locomotion", "manipulation", "speed_check", "pebble",
+                                  "pebble_init"])
 def test_checked_in_studies_parse(name: str) -> None:
     s = st.load_study(ROOT / "studies" / f"{name}.toml")
     assert s.name == name and len(set(s.cell_names)) == len(s.cells)
@@ -381,6 +382,9 @@ def test_checked_in_studies_parse(name: str) -> None:
     if name == "locomotion":
         assert s.seeds == (0, 1, 2, 3, 4) and s.min_seeds == 3 and len(s.cells) == 14
         assert {c.fields.get("agent_term") for c in s.cells} == {None, "paper", "penalise", "relative"}
+    if name == "pebble_init":  # the two cells differ only in the initialisers
+        a, b = (c.fields for c in s.cells)
+        assert {k for k in set(a) | set(b) if a.get(k) != b.get(k)} == {"reward_init", "sac_init"}
     if name == "speed_check":  # the two cells differ only in the reward-training options
         a, b = (c.fields for c in s.cells)
         assert {k for k in set(a) | set(b) if a.get(k) != b.get(k)} == {
