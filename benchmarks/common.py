@@ -10,6 +10,7 @@ import fcntl
 import json
 import os
 import platform
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -35,6 +36,25 @@ def hardware_info() -> dict[str, Any]:
         except Exception:  # noqa: BLE001 - a missing package is reported, not fatal
             info[mod] = None
     return info
+
+
+def code_commit() -> dict[str, Any]:
+    """The commit of the code that ran: ``VARP_JAX_COMMIT`` when set (a ``git archive`` copy has no
+    ``.git`` of its own), else ``git rev-parse HEAD`` of this repository and whether tracked files
+    differ from it; ``None`` values where git cannot tell."""
+    if os.environ.get("VARP_JAX_COMMIT"):
+        return {"commit": os.environ["VARP_JAX_COMMIT"], "dirty": None}
+    repo = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str | None:
+        try:
+            r = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status)}
 
 
 def _cpu_name() -> str:
@@ -168,11 +188,12 @@ def print_table(rows: list[dict[str, Any]], title: str = "") -> None:
 
 def write_json(name: str, rows: list[dict[str, Any]], out_dir: str | os.PathLike = "runs/benchmarks",
                **extra: Any) -> Path:
-    """Write ``{"benchmark": name, "hardware": ..., "rows": rows, **extra}`` to ``out_dir/name.json``."""
+    """Write ``{"benchmark": name, "code": {"commit", "dirty"}, "hardware": ..., "rows": rows, **extra}``
+    to ``out_dir/name.json``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
-    path.write_text(json.dumps({"benchmark": name, "hardware": hardware_info(), "rows": rows, **extra},
-                               indent=2))
+    doc = {"benchmark": name, "code": code_commit(), "hardware": hardware_info(), "rows": rows, **extra}
+    path.write_text(json.dumps(doc, indent=2))
     print(f"wrote {path}")
     return path

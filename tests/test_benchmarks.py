@@ -42,6 +42,9 @@ def test_json_written(tiny_run, bench):
     hw = doc["hardware"]
     for key in ("cpu", "cpu_count", "jax_backend", "jax", "python"):
         assert key in hw
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    if head.returncode == 0:  # the code that ran, though each script ran in a scratch directory
+        assert doc["code"]["commit"] == head.stdout.strip() and doc["code"]["dirty"] in (True, False)
 
 
 def test_nothing_left_behind(tiny_run):
