@@ -230,7 +230,7 @@ def like_the_recording_but_flags() -> bool:
     return here["xla"] != there["xla"] and {**here, "xla": there["xla"]} == there
 
 
-_AT_DEFAULT_FLAGS = r'''
+_IN_A_PROCESS = r'''
 import json, sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
@@ -240,18 +240,24 @@ run_cli.main(small_cfg(Path(sys.argv[2]), sys.argv[3], **json.loads(sys.argv[4])
 '''
 
 
+def run_in_a_process(out: Path, method: str, env: dict[str, str] | None = None, **kw: Any) -> dict[str, Any]:
+    """``run_cli.main(small_cfg(out, method, **kw))`` in a process of its own (environment ``env``,
+    default: this one's without an API key); returns the run's summary (its ``summary.json``)."""
+    p = subprocess.run([sys.executable, "-c", _IN_A_PROCESS, str(REPO), str(out), method, json.dumps(kw)],
+                       cwd=REPO, env=_env_no_key() if env is None else env, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads((out / "summary.json").read_text())
+
+
 def run_at_default_flags(out: Path, method: str, **kw: Any) -> dict[str, Any]:
-    """``run_cli.main(small_cfg(out, method, **kw))`` in a process of its own with XLA's default flags
-    (the test flags of tests/conftest.py taken out of ``XLA_FLAGS``), as the fixtures were recorded;
-    returns the run's summary (its ``summary.json``)."""
+    """:func:`run_in_a_process` with XLA's default flags (the test flags of tests/conftest.py taken out
+    of ``XLA_FLAGS``), as the fixtures were recorded."""
     from tests.conftest import FAST_COMPILE_XLA_FLAGS
 
     env = {**_env_no_key(), "VARP_TESTS_XLA": "default",
            "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE_XLA_FLAGS, "").strip()}
-    p = subprocess.run([sys.executable, "-c", _AT_DEFAULT_FLAGS, str(REPO), str(out), method, json.dumps(kw)],
-                       cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads((out / "summary.json").read_text())
+    return run_in_a_process(out, method, env, **kw)
 
 
 def assert_same_rows(got: list[dict[str, Any]], want: list[dict[str, Any]], xla: str | None = None) -> None:
@@ -296,6 +302,19 @@ def test_a_small_run_gives_the_recorded_rows(run_method, method: str, tmp_path: 
     else:
         out, _ = run_method(method)
     assert_same_rows(rows_of(out, method=method), want, xla=xla)
+
+
+def test_a_run_gives_the_same_rows_in_another_process(run_method, tmp_path: Path) -> None:
+    """The same ``--small`` PEBBLE run in this process and in a fresh one, at the same XLA flags, writes
+    the same rows, floats bit for bit (on every machine, unlike the recorded rows): nothing of a run
+    depends on the process (hash seeds, thread timing, what ran before it in the process)."""
+    here, _ = run_method("pebble")
+    there = tmp_path / "there"
+    run_in_a_process(there, "pebble")
+    a, b = rows_of(here), rows_of(there)
+    assert len(a) == len(b) > 5 and any("loss" in r for r in a)
+    for x, y in zip(a, b, strict=True):
+        assert x == y, {k: (x.get(k), y.get(k)) for k in set(x) | set(y) if x.get(k) != y.get(k)}
 
 
 def test_a_checkpoint_of_an_earlier_version_resumes(tmp_path: Path) -> None:
