@@ -371,7 +371,7 @@ value = 0.5
 
 @pytest.mark.unit
 @pytest.mark.parametrize("name", ["ci_small", "locomotion", "manipulation", "speed_check", "pebble",
-                                  "pebble_init"])
+                                  "pebble_init", "locomotion_bpref"])
 def test_checked_in_studies_parse(name: str) -> None:
     s = st.load_study(ROOT / "studies" / f"{name}.toml")
     assert s.name == name and len(set(s.cell_names)) == len(s.cells)
@@ -382,6 +382,14 @@ def test_checked_in_studies_parse(name: str) -> None:
     if name == "locomotion":
         assert s.seeds == (0, 1, 2, 3, 4) and s.min_seeds == 3 and len(s.cells) == 14
         assert {c.fields.get("agent_term") for c in s.cells} == {None, "paper", "penalise", "relative"}
+    if name == "locomotion_bpref":  # locomotion.toml's cells and claims at pebble.toml's schedule
+        old = st.load_study(ROOT / "studies" / "locomotion.toml")
+        assert s.cell_names == old.cell_names and s.claims == old.claims
+        sched = {"num_envs": 10, "utd": 1.0, "eval_every": 25000, "selection": "uniform"}
+        for c, o in zip(s.cells, old.cells, strict=True):
+            assert {k: c.fields.get(k) for k in sched} == sched
+            assert {k: v for k, v in c.fields.items() if k not in sched} == {
+                k: v for k, v in o.fields.items() if k not in sched}
     if name == "pebble_init":  # the two cells differ only in the initialisers
         a, b = (c.fields for c in s.cells)
         assert {k for k in set(a) | set(b) if a.get(k) != b.get(k)} == {"reward_init", "sac_init"}
