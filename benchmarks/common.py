@@ -10,7 +10,6 @@ import fcntl
 import json
 import os
 import platform
-import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -39,22 +38,13 @@ def hardware_info() -> dict[str, Any]:
 
 
 def code_commit() -> dict[str, Any]:
-    """The commit of the code that ran: ``VARP_JAX_COMMIT`` when set (a ``git archive`` copy has no
-    ``.git`` of its own), else ``git rev-parse HEAD`` of this repository and whether tracked files
-    differ from it; ``None`` values where git cannot tell."""
-    if os.environ.get("VARP_JAX_COMMIT"):
-        return {"commit": os.environ["VARP_JAX_COMMIT"], "dirty": None}
-    repo = Path(__file__).resolve().parents[1]
+    """The commit of the code that ran (the study runner's record: ``VARP_JAX_COMMIT`` when set, for a
+    ``git archive`` copy without ``.git``, else this repository's ``HEAD`` and whether tracked files
+    differ from it; ``None`` where git cannot tell), read in the repository whatever the working
+    directory (``benchmarks.all`` runs each script in a scratch directory)."""
+    from experiments.study_harvest import git_info
 
-    def git(*args: str) -> str | None:
-        try:
-            r = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=30)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return r.stdout.strip() if r.returncode == 0 else None
-
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status)}
+    return git_info(Path(__file__).resolve().parents[1])
 
 
 def _cpu_name() -> str:
