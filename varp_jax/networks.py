@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 Init = Literal["lecun", "orthogonal", "torch"]
-#: The layer initialisers of :class:`MLP` (its ``init``): ``lecun`` is flax's default (lecun-normal
+#: The layer initialisers of :class:`MLP` (its ``initializer``): ``lecun`` is flax's default (lecun-normal
 #: weights, zero biases); ``orthogonal`` is B-Pref's SAC networks' (``utils.weight_init``: orthogonal
 #: weights of gain 1, zero biases); ``torch`` is PyTorch's ``nn.Linear`` default, which B-Pref's reward
 #: model keeps (weights and biases uniform in +-1/sqrt(fan_in)).
@@ -45,7 +45,7 @@ class MLP(nn.Module):
     activation: Callable[[jax.Array], jax.Array] = nn.relu
     output_activation: Callable[[jax.Array], jax.Array] | None = None
     initializer: str = "lecun"
-    """The layers' initialiser (:data:`INITS`): only the parameters ``init`` draws depend on it."""
+    """The layers' initialiser (:data:`INITS`): only the initial parameters depend on it."""
     dtype: Any = None
     """Compute dtype of the layers (e.g. ``jnp.bfloat16``); parameters stay float32 and the output is
     cast back to float32 before ``output_activation``. ``None``: float32 throughout."""
