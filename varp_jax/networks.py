@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -14,7 +14,7 @@ Init = Literal["lecun", "orthogonal", "torch"]
 #: weights, zero biases); ``orthogonal`` is B-Pref's SAC networks' (``utils.weight_init``: orthogonal
 #: weights of gain 1, zero biases); ``torch`` is PyTorch's ``nn.Linear`` default, which B-Pref's reward
 #: model keeps (weights and biases uniform in +-1/sqrt(fan_in)).
-INITS: tuple[str, ...] = ("lecun", "orthogonal", "torch")
+INITS: tuple[str, ...] = get_args(Init)
 
 
 def layer_init(kind: str, fan_in: int) -> tuple[Callable, Callable]:

@@ -23,7 +23,7 @@ import numpy as np
 import optax
 
 from varp_jax.choices import check_choices
-from varp_jax.networks import MLP, concat
+from varp_jax.networks import MLP, Init, concat
 
 AgentTerm = Literal["paper", "penalise", "relative"]
 AGENT_TERMS: tuple[str, ...] = ("paper", "penalise", "relative")
@@ -77,7 +77,7 @@ class RewardConfig:
     (e.g. a ``tanh`` output) when ``lam > 0``: the agent term pushes them up. Functions that only
     get parameters (``predict``, ``pref_probs``, ``varp_loss``, ...) take the same factory as
     their ``net`` argument."""
-    init: Literal["lecun", "orthogonal", "torch"] = "lecun"
+    init: Init = "lecun"
     """The members' layer initialiser (:data:`varp_jax.networks.INITS`) when ``net`` is ``None``:
     ``lecun`` (flax's default, ours) or ``torch`` (PyTorch's ``nn.Linear`` default, which B-Pref's
     reward model keeps: weights and biases uniform in +-1/sqrt(fan_in))."""
