@@ -186,11 +186,10 @@ def train(cfg: RunConfig, *, labeller: Any = None, reward_net: Any = None) -> di
     Environments run in worker processes started with ``spawn``, which import the calling script
     again: in a script, call this under ``if __name__ == "__main__":``.
     """
-    if reward_net is not None and (cfg.reward_dtype != "float32" or cfg.reward_init != "lecun"):
-        field, value = (("reward_dtype", cfg.reward_dtype) if cfg.reward_dtype != "float32"
-                        else ("reward_init", cfg.reward_init))
-        raise ValueError(f"{field}={value!r} applies to the built-in reward MLP; set it inside your own "
-                         "reward_net instead")
+    for field, default in (("reward_dtype", "float32"), ("reward_init", "lecun")):
+        if reward_net is not None and (value := getattr(cfg, field)) != default:
+            raise ValueError(f"{field}={value!r} applies to the built-in reward MLP; set it inside your "
+                             "own reward_net instead")
     check_caller()
     rs = plan(cfg, labeller=labeller)
     if reward_net is not None:

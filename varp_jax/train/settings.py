@@ -103,10 +103,8 @@ def resolve(cfg: RunConfig) -> Resolved:
                                     agent_num_segments=8)
     if cfg.sac_dtype != "float32":
         sac_cfg = dataclasses.replace(sac_cfg, compute_dtype=cfg.sac_dtype)
-    if cfg.sac_init != "lecun":
-        sac_cfg = dataclasses.replace(sac_cfg, init=cfg.sac_init)
-    if cfg.reward_init != "lecun":
-        r_cfg = dataclasses.replace(r_cfg, init=cfg.reward_init)
+    sac_cfg = dataclasses.replace(sac_cfg, init=cfg.sac_init)
+    r_cfg = dataclasses.replace(r_cfg, init=cfg.reward_init)
     if cfg.reward_dtype == "bfloat16":
         r_cfg = dataclasses.replace(r_cfg, net=rm.bf16_net(tuple(r_cfg.hidden), r_cfg.init))
     seg = p["segment"] if cfg.segment == "auto" else cfg.segment
